@@ -1,0 +1,214 @@
+"""The cubic-spline action set (paper, section "Experimental results", Eq. splineConst).
+
+Every action is a 2-D cubic C(u) = beta [1, u, u^2, u^3]^T, u in [0, 1], that starts at
+the pose, leaves it along the heading and has arc length `length` metres (the paper's
+"unit total length", scaled). Five shapes are offered: straight, slight and sharp turns to
+each side. Each shape is a cubic Hermite curve towards the end of a circular arc of the
+same turn angle, then scaled so that its arc length is exactly `length`.
+
+The shapes are built once in the pose's local frame; an action at a pose is that shape
+rotated and translated, which keeps the tree search cheap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+# Gauss-Legendre nodes on [0, 1] for arc-length integrals of the (polynomial) speed.
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(32)
+_GL_U, _GL_W = (_GL_X + 1.0) / 2.0, _GL_W / 2.0
+# Dense u table for inverting the arc length (the speed of these shapes varies < 2x).
+_U_TABLE = np.linspace(0.0, 1.0, 1025)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A planar pose: position x, y (m, ENU) and heading (rad, from +x towards +y)."""
+
+    x: float
+    y: float
+    heading: float
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.array([self.x, self.y])
+
+
+def _powers(u: np.ndarray, order: int = 0) -> np.ndarray:
+    """Rows [1, u, u^2, u^3] differentiated `order` times w.r.t. u: shape (4, len(u))."""
+    u = np.atleast_1d(np.asarray(u, dtype=float))
+    one, zero = np.ones_like(u), np.zeros_like(u)
+    if order == 0:
+        return np.stack([one, u, u**2, u**3])
+    if order == 1:
+        return np.stack([zero, one, 2 * u, 3 * u**2])
+    if order == 2:
+        return np.stack([zero, zero, 2 * one, 6 * u])
+    raise ValueError(f"derivative order {order} not supported")
+
+
+def arc_length(beta: np.ndarray, u_end: float = 1.0) -> float:
+    """Arc length in metres of C over [0, u_end]; beta shape (2, 4)."""
+    u = _GL_U * u_end
+    speed = np.linalg.norm(beta @ _powers(u, 1), axis=0)
+    return float(u_end * np.sum(_GL_W * speed))
+
+
+def _hermite_shape(turn: float) -> np.ndarray:
+    """Local-frame beta (2, 4) of unit arc length turning by `turn` rad (left positive)."""
+    if abs(turn) < 1e-9:
+        beta = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    else:
+        # End point and tangent of a unit-length circular arc turning by `turn`.
+        p1 = np.array([np.sin(turn), 1.0 - np.cos(turn)]) / turn
+        t1 = np.array([np.cos(turn), np.sin(turn)])
+        t0 = np.array([1.0, 0.0])
+        # Tangent magnitude that makes a Hermite cubic follow a circular arc closely.
+        alpha = 4.0 / 3.0 * np.tan(turn / 4.0) / np.sin(turn / 2.0) * np.linalg.norm(p1)
+        alpha = alpha if np.isfinite(alpha) and alpha > 0 else 1.0
+        m0, m1 = alpha * t0, alpha * t1
+        # Hermite basis in power form: C = p0 + m0 u + (3(p1-p0) - 2 m0 - m1) u^2
+        #                                  + (2(p0-p1) + m0 + m1) u^3, with p0 = 0.
+        beta = np.column_stack([np.zeros(2), m0, 3 * p1 - 2 * m0 - m1, -2 * p1 + m0 + m1])
+    return beta / arc_length(beta)
+
+
+@dataclass(frozen=True)
+class Action:
+    """One spline from `start`.
+
+    beta: world-frame coefficients, metres, shape (2, 4).
+    points: sample points at equal arc-length spacing (the sensor fires at a fixed rate at
+        constant speed), metres, shape (M, 2); the start itself is not sampled.
+    sample_u: the spline parameter of each sample point, shape (M,).
+    end: the pose after the action.
+    index: which shape of the action set (0 .. n_shapes-1), or -1 for the turn-back.
+    """
+
+    beta: np.ndarray
+    points: np.ndarray
+    sample_u: np.ndarray
+    start: Pose
+    end: Pose
+    length: float
+    index: int
+    name: str
+
+    def position(self, u: np.ndarray) -> np.ndarray:
+        """C(u), metres, shape (len(u), 2)."""
+        return (self.beta @ _powers(u, 0)).T
+
+    def derivative(self, u: np.ndarray, order: int = 1) -> np.ndarray:
+        """d^order C / du^order, shape (len(u), 2)."""
+        return (self.beta @ _powers(u, order)).T
+
+    def u_at_distance(self, s: np.ndarray) -> np.ndarray:
+        """Spline parameter u at arc length s metres along the action (clipped to [0, L])."""
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
+        return np.interp(s, self._arc_table, _U_TABLE)
+
+    @cached_property
+    def _arc_table(self) -> np.ndarray:
+        speed = np.linalg.norm(self.beta @ _powers(_U_TABLE, 1), axis=0)
+        # Trapezoid rule on a 1025-point table: error ~1e-7 L on these smooth cubics.
+        steps = 0.5 * (speed[1:] + speed[:-1]) * np.diff(_U_TABLE)
+        table = np.concatenate([[0.0], np.cumsum(steps)])
+        return table * (self.length / table[-1])
+
+
+@dataclass(frozen=True)
+class ActionSet:
+    """The five actions of the paper from any pose, restricted to a rectangle.
+
+    length: arc length of every action, metres (> 0).
+    samples: sample points per action (the paper: 8).
+    turns: heading change of each shape, rad (left positive).
+    bounds: (x_min, x_max, y_min, y_max) of the mapped area, or None for no limit.
+    margin: how far inside the bounds every sample point and end point must stay, metres.
+    """
+
+    length: float = 1.0
+    samples: int = 8
+    turns: tuple[float, ...] = (-np.pi / 3, -np.pi / 6, 0.0, np.pi / 6, np.pi / 3)
+    bounds: tuple[float, float, float, float] | None = None
+    margin: float = 0.0
+    _shapes: list = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.length) and self.length > 0):
+            raise ValueError(f"action length must be positive, got {self.length}")
+        if int(self.samples) != self.samples or self.samples < 1:
+            raise ValueError(f"samples per action must be a positive integer, got {self.samples}")
+        if len(self.turns) < 1:
+            raise ValueError("the action set needs at least one turn angle")
+        if self.bounds is not None:
+            x0, x1, y0, y1 = self.bounds
+            if not (x1 - x0 > 2 * self.margin and y1 - y0 > 2 * self.margin):
+                raise ValueError(f"bounds {self.bounds} leave no room inside margin {self.margin}")
+        shapes = [self._local(turn) for turn in self.turns]
+        object.__setattr__(self, "_shapes", shapes)
+        object.__setattr__(self, "_turn_back", {side: self._local(side * np.pi * 0.95)
+                                                for side in (-1, 1)})
+
+    def _local(self, turn: float):
+        """(beta, sample points, sample u, end point, end heading) in the local frame."""
+        beta = _hermite_shape(turn) * self.length
+        speed = np.linalg.norm(beta @ _powers(_U_TABLE, 1), axis=0)
+        table = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1])
+                                                  * np.diff(_U_TABLE))])
+        s = np.arange(1, self.samples + 1) / self.samples * table[-1]
+        u = np.interp(s, table, _U_TABLE)
+        pts = (beta @ _powers(u)).T
+        tangent = beta @ _powers(np.array([1.0]), 1)
+        return beta, pts, u, pts[-1], float(np.arctan2(tangent[1, 0], tangent[0, 0]))
+
+    def _place(self, local, pose: Pose, index: int, name: str) -> Action:
+        beta_l, pts_l, u, end_l, dheading = local
+        c, s = np.cos(pose.heading), np.sin(pose.heading)
+        rot = np.array([[c, -s], [s, c]])
+        beta = rot @ beta_l
+        beta[:, 0] += (pose.x, pose.y)
+        pts = pts_l @ rot.T + (pose.x, pose.y)
+        end_xy = rot @ end_l + (pose.x, pose.y)
+        heading = float(np.angle(np.exp(1j * (pose.heading + dheading))))
+        return Action(beta, pts, u, pose, Pose(float(end_xy[0]), float(end_xy[1]), heading),
+                      self.length, index, name)
+
+    def _inside(self, action: Action) -> bool:
+        if self.bounds is None:
+            return True
+        x0, x1, y0, y1 = self.bounds
+        m = self.margin
+        p = action.points
+        return bool(np.all((p[:, 0] >= x0 + m) & (p[:, 0] <= x1 - m)
+                           & (p[:, 1] >= y0 + m) & (p[:, 1] <= y1 - m)))
+
+    @property
+    def size(self) -> int:
+        return len(self._shapes)
+
+    def all_actions(self, pose: Pose) -> list[Action]:
+        """Every shape from `pose`, ignoring the bounds."""
+        return [self._place(local, pose, i, f"turn{np.degrees(t):+.0f}")
+                for i, (local, t) in enumerate(zip(self._shapes, self.turns, strict=True))]
+
+    def actions(self, pose: Pose) -> list[Action]:
+        """The actions offered at `pose`: those that stay inside the bounds; where none does,
+        the single turn-back towards the centre of the area."""
+        offered = [a for a in self.all_actions(pose) if self._inside(a)]
+        if offered:
+            return offered
+        return [self.turn_back(pose)]
+
+    def turn_back(self, pose: Pose) -> Action:
+        """A near U-turn to the side that ends closer to the centre of the bounds."""
+        if self.bounds is None:
+            centre = pose.xy
+        else:
+            x0, x1, y0, y1 = self.bounds
+            centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+        options = [self._place(self._turn_back[side], pose, -1, "turn-back") for side in (-1, 1)]
+        return min(options, key=lambda a: float(np.linalg.norm(a.end.xy - centre)))

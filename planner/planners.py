@@ -1,0 +1,194 @@
+"""The planners the paper compares, behind one interface `plan(belief, pose) -> Action`.
+
+random    uniform over the offered actions (the paper's baseline)
+explorer  the myopic explorer: the action with the most belief uncertainty (Figure compTraj)
+myopic    Eq. myopic_continuous_planning: exhaustive over the actions, Eq. traj_val_belief
+sbo       Marchant et al. 2014: tree search with the UCB reward mu + kappa sigma
+bopomdp   Algorithm MCTS with Eq. traj_val_belief
+exhaustive every action sequence to `depth` (the exact answer MCTS approximates)
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Protocol
+
+import numpy as np
+
+from planner.actions import Action, ActionSet, Pose
+from planner.gp import GaussianProcess
+from planner.lookahead import FANTASIES, Lookahead
+from planner.mcts import CHOICES, MCTS, exhaustive_values
+from planner.reward import SIGMA_READINGS
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Settings shared by the planners (each uses the ones it needs).
+
+    kappa: exploration-exploitation weight of the rewards (the paper: 5 simulated, 10 Gazebo).
+    depth, iterations: the tree search's look-ahead (actions) and budget (MCTS iterations).
+    sigma: "std" or "var", the reading of the paper's sigma (planner/reward.py).
+    fantasy: "mean" or "sample", the observations assumed inside the tree.
+    discount: gamma per action. kappa_mc: UCT exploration weight (planner/mcts.py).
+    choose: how MCTS picks its answer: "reward", "mean" or "visits".
+    """
+
+    kappa: float = 5.0
+    depth: int = 3
+    iterations: int = 300
+    sigma: str = "std"
+    fantasy: str = "mean"
+    discount: float = 1.0
+    kappa_mc: float = 1 / np.sqrt(2)
+    choose: str = "reward"
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.kappa) and self.kappa >= 0):
+            raise ValueError(f"kappa must be finite and >= 0, got {self.kappa}")
+        if self.sigma not in SIGMA_READINGS:
+            raise ValueError(f"sigma must be 'std' or 'var', got {self.sigma!r}")
+        if self.fantasy not in FANTASIES:
+            raise ValueError(f"fantasy must be 'mean' or 'sample', got {self.fantasy!r}")
+        if self.choose not in CHOICES:
+            raise ValueError(f"choose must be one of {', '.join(CHOICES)}, got {self.choose!r}")
+        MCTS(self.depth, self.iterations, self.kappa_mc, self.discount, self.choose)  # validates
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One planning step: the chosen action, every candidate first action with its value
+    (the planner's own score: reward, accumulated tree reward, or 0 for random), and the
+    planning wall time in seconds."""
+
+    action: Action
+    candidates: tuple[Action, ...]
+    values: tuple[float, ...]
+    planning_time_s: float
+
+
+class Planner(Protocol):
+    name: str
+
+    def decide(self, belief: GaussianProcess, pose: Pose,
+               actions: ActionSet | None = None) -> Decision: ...
+
+    def plan(self, belief: GaussianProcess, pose: Pose,
+             actions: ActionSet | None = None) -> Action: ...
+
+
+class _Base:
+    name = "base"
+
+    def __init__(self, config: PlannerConfig, rng: np.random.Generator,
+                 actions: ActionSet | None = None) -> None:
+        self.config = config
+        self.rng = rng
+        self.actions = actions or ActionSet()
+
+    def plan(self, belief: GaussianProcess, pose: Pose,
+             actions: ActionSet | None = None) -> Action:
+        return self.decide(belief, pose, actions).action
+
+    def decide(self, belief: GaussianProcess, pose: Pose,
+               actions: ActionSet | None = None) -> Decision:
+        t0 = time.perf_counter()
+        candidates, values, index = self._choose(belief, pose, actions or self.actions)
+        return Decision(candidates[index], tuple(candidates), tuple(values),
+                        time.perf_counter() - t0)
+
+    def _choose(self, belief, pose, actions) -> tuple[list[Action], list[float], int]:
+        raise NotImplementedError
+
+
+class RandomPlanner(_Base):
+    name = "random"
+
+    def _choose(self, belief, pose, actions):
+        offered = actions.actions(pose)
+        return offered, [0.0] * len(offered), int(self.rng.integers(len(offered)))
+
+
+class MyopicPlanner(_Base):
+    """Eq. myopic_continuous_planning: r* = argmax over the actions of r(Theta, p, b(f))."""
+
+    name = "myopic"
+    kind = "bopomdp"
+
+    def _choose(self, belief, pose, actions):
+        look = Lookahead(belief, self.config.kappa, self.kind, self.config.sigma, "mean")
+        offered = actions.actions(pose)
+        blocks = look.blocks([(a.index,) for a in offered], [a.points for a in offered])
+        values = [look.step(look.root, b, extend=False)[0] for b in blocks]
+        return offered, values, int(np.argmax(values))
+
+
+class ExplorerPlanner(MyopicPlanner):
+    """The myopic explorer: favours the action that sees the most uncertainty."""
+
+    name = "explorer"
+    kind = "explorer"
+
+
+class TreePlanner(_Base):
+    """Algorithm MCTS with Eq. traj_val_belief (BO-POMDP)."""
+
+    name = "bopomdp"
+    kind = "bopomdp"
+
+    def _choose(self, belief, pose, actions):
+        c = self.config
+        look = Lookahead(belief, c.kappa, self.kind, c.sigma, c.fantasy)
+        search = MCTS(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
+        result = search.search(look, pose, actions, self.rng)
+        children = list(result.children)
+        index = next(i for i, ch in enumerate(children) if ch.action is result.action)
+        return [ch.action for ch in children], [ch.R for ch in children], index
+
+
+class SBOPlanner(TreePlanner):
+    """Sequential BO (Marchant et al. 2014): the same tree, UCB reward mu + kappa sigma."""
+
+    name = "sbo"
+    kind = "ucb"
+
+
+class ExhaustivePlanner(_Base):
+    """Every sequence of `depth` actions under the fantasy belief; the first action of the
+    best one. 5^depth sequences: the oracle for MCTS on small trees."""
+
+    name = "exhaustive"
+
+    def _choose(self, belief, pose, actions):
+        c = self.config
+        look = Lookahead(belief, c.kappa, "bopomdp", c.sigma, c.fantasy)
+        pairs = exhaustive_values(look, pose, actions, c.depth, c.discount, self.rng)
+        values = [v for _, v in pairs]
+        return [a for a, _ in pairs], values, int(np.argmax(values))
+
+
+PLANNERS: dict[str, type[_Base]] = {
+    "random": RandomPlanner,
+    "explorer": ExplorerPlanner,
+    "myopic": MyopicPlanner,
+    "sbo": SBOPlanner,
+    "bopomdp": TreePlanner,
+    "exhaustive": ExhaustivePlanner,
+}
+
+
+def make_planner(name: str, config: PlannerConfig | None = None,
+                 rng: np.random.Generator | None = None,
+                 actions: ActionSet | None = None) -> _Base:
+    """A planner by name; ValueError naming the choices if the name is unknown."""
+    try:
+        cls = PLANNERS[name]
+    except KeyError:
+        raise ValueError(f"unknown planner {name!r}: use one of {', '.join(PLANNERS)}") from None
+    if rng is None:
+        raise ValueError("a planner needs a seeded numpy Generator")
+    return cls(config if config is not None else PlannerConfig(), rng, actions)

@@ -1,0 +1,86 @@
+"""Eq. splineConst on every action, and the bounded action set."""
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from planner.actions import ActionSet, Pose
+
+
+def numeric_arc_length(action):
+    def speed(u):
+        return float(np.linalg.norm(action.derivative(np.array([u]))[0]))
+    return quad(speed, 0.0, 1.0, epsabs=1e-12, epsrel=1e-12)[0]
+
+
+@pytest.mark.parametrize("length", [1.0, 2.5])
+@pytest.mark.parametrize("heading", [0.0, 1.0, -2.7])
+def test_every_action_satisfies_the_spline_constraints(length, heading):
+    pose = Pose(1.5, -2.0, heading)
+    for a in ActionSet(length=length).all_actions(pose) + [ActionSet(length=length).turn_back(pose)]:
+        # Starts at the pose (to rounding).
+        np.testing.assert_allclose(a.position(np.array([0.0]))[0], pose.xy, atol=1e-12)
+        # Leaves along the heading: the tangent's angle is the heading (Eq. splineConst).
+        t = a.derivative(np.array([0.0]))[0]
+        assert np.arctan2(t[1], t[0]) == pytest.approx(heading, abs=1e-9)
+        # Arc length, checked by adaptive quadrature independent of the module's own rule.
+        assert numeric_arc_length(a) == pytest.approx(length, abs=1e-6)
+        # The end pose is the curve's end, heading along its end tangent.
+        np.testing.assert_allclose(a.position(np.array([1.0]))[0], a.end.xy, atol=1e-9)
+        te = a.derivative(np.array([1.0]))[0]
+        assert np.angle(np.exp(1j * (np.arctan2(te[1], te[0]) - a.end.heading))) == \
+            pytest.approx(0.0, abs=1e-9)
+
+
+def test_samples_are_evenly_spaced_along_the_arc():
+    a = ActionSet(length=2.0, samples=8).all_actions(Pose(0, 0, 0))[0]
+    s = np.array([quad(lambda u: float(np.linalg.norm(a.derivative(np.array([u]))[0])),
+                       0.0, ui)[0] for ui in a.sample_u])
+    # A 1025-point arc-length table interpolated linearly: ~1e-6 m.
+    np.testing.assert_allclose(s, np.arange(1, 9) / 8 * 2.0, atol=1e-5)
+    np.testing.assert_allclose(a.points, a.position(a.sample_u), atol=1e-12)
+
+
+def test_five_actions_go_straight_and_turn_both_ways():
+    actions = ActionSet().all_actions(Pose(0, 0, 0))
+    headings = [a.end.heading for a in actions]
+    assert len(actions) == 5
+    assert headings == sorted(headings)  # right sharp .. left sharp
+    assert headings[2] == pytest.approx(0.0)
+    assert headings[0] < headings[1] < 0 < headings[3] < headings[4]
+    assert headings[0] == pytest.approx(-headings[4])
+
+
+def test_actions_leaving_the_area_are_not_offered():
+    s = ActionSet(bounds=(-5, 5, -5, 5))
+    near_wall = s.actions(Pose(4.5, 0.0, 0.0))  # heading straight at the east wall
+    assert 0 < len(near_wall) < 5
+    for a in near_wall:
+        assert np.all(np.abs(a.points) <= 5)
+    # In a corner facing out, nothing fits: one turn-back towards the centre.
+    cornered = s.actions(Pose(4.9, 4.9, np.pi / 4))
+    assert [a.name for a in cornered] == ["turn-back"]
+    back = cornered[0]
+    end_dir = np.array([np.cos(back.end.heading), np.sin(back.end.heading)])
+    assert end_dir @ (-back.end.xy) > 0  # it ends heading back towards the centre
+    # The U-turn reaches 0.27 L ahead and 0.77 L to the side (checked below), so a mission
+    # whose action bounds keep 0.8 L inside the mapped area never leaves it.
+    assert np.all(np.abs(back.points) <= 5 + 0.8 * s.length)
+
+
+def test_turn_backs_stay_within_eight_tenths_of_an_action_of_the_area():
+    s = ActionSet(bounds=(-5, 5, -5, 5))
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        pose = Pose(*rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi))
+        for a in s.actions(pose):
+            assert np.all(np.abs(a.points) <= 5 + 0.8 * s.length)
+
+
+def test_bad_action_sets_are_refused():
+    with pytest.raises(ValueError, match="length"):
+        ActionSet(length=0.0)
+    with pytest.raises(ValueError, match="samples"):
+        ActionSet(samples=0)
+    with pytest.raises(ValueError, match="no room"):
+        ActionSet(bounds=(0, 1, 0, 1), margin=0.6)
