@@ -17,7 +17,8 @@ def numeric_arc_length(action):
 @pytest.mark.parametrize("heading", [0.0, 1.0, -2.7])
 def test_every_action_satisfies_the_spline_constraints(length, heading):
     pose = Pose(1.5, -2.0, heading)
-    for a in ActionSet(length=length).all_actions(pose) + [ActionSet(length=length).turn_back(pose)]:
+    s = ActionSet(length=length)
+    for a in s.all_actions(pose) + [s.turn_back(pose)]:
         # Starts at the pose (to rounding).
         np.testing.assert_allclose(a.position(np.array([0.0]))[0], pose.xy, atol=1e-12)
         # Leaves along the heading: the tangent's angle is the heading (Eq. splineConst).

@@ -252,7 +252,7 @@ def from_height_map(path: Path, size: tuple[float, float]) -> Terrain:
             h = img[..., :3].mean(axis=-1) if img.ndim == 3 else img
             # PNG rows run top to bottom; our row 0 is the smallest y.
             h = np.asarray(h, dtype=float)[::-1]
-    except (OSError, ValueError) as exc:
+    except Exception as exc:  # numpy and PIL raise many kinds (PIL: SyntaxError) on junk
         raise TerrainError(f"cannot read height map {path}: {exc}") from None
     if not np.issubdtype(np.asarray(h).dtype, np.number):
         raise TerrainError(f"height map {path} does not hold numbers")
