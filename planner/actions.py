@@ -177,14 +177,23 @@ class ActionSet:
         return Action(beta, pts, u, pose, Pose(float(end_xy[0]), float(end_xy[1]), heading),
                       self.length, index, name)
 
-    def _inside(self, action: Action) -> bool:
+    def _violation(self, xy: np.ndarray) -> np.ndarray:
+        """How far each point (k, 2) lies outside the bounds shrunk by the margin, metres."""
         if self.bounds is None:
-            return True
+            return np.zeros(len(xy))
         x0, x1, y0, y1 = self.bounds
         m = self.margin
-        p = action.points
-        return bool(np.all((p[:, 0] >= x0 + m) & (p[:, 0] <= x1 - m)
-                           & (p[:, 1] >= y0 + m) & (p[:, 1] <= y1 - m)))
+        dx = np.maximum(np.maximum(x0 + m - xy[:, 0], xy[:, 0] - (x1 - m)), 0.0)
+        dy = np.maximum(np.maximum(y0 + m - xy[:, 1], xy[:, 1] - (y1 - m)), 0.0)
+        return np.hypot(dx, dy)
+
+    def _acceptable(self, action: Action, start_violation: float) -> bool:
+        """Inside the bounds all along; or, from a pose already outside them (after a
+        turn-back), never farther out than the start and ending closer in."""
+        v = self._violation(action.points)
+        if start_violation == 0.0:
+            return bool(np.all(v == 0.0))
+        return bool(np.all(v <= start_violation) and v[-1] < start_violation)
 
     @property
     def size(self) -> int:
@@ -196,19 +205,22 @@ class ActionSet:
                 for i, (local, t) in enumerate(zip(self._shapes, self.turns, strict=True))]
 
     def actions(self, pose: Pose) -> list[Action]:
-        """The actions offered at `pose`: those that stay inside the bounds; where none does,
-        the single turn-back towards the centre of the area."""
-        offered = [a for a in self.all_actions(pose) if self._inside(a)]
+        """The actions offered at `pose`: those that stay inside the bounds (or, from
+        outside, head back in); where none does, the single turn-back that strays least."""
+        start = float(self._violation(pose.xy[None])[0])
+        offered = [a for a in self.all_actions(pose) if self._acceptable(a, start)]
         if offered:
             return offered
         return [self.turn_back(pose)]
 
     def turn_back(self, pose: Pose) -> Action:
-        """A near U-turn to the side that ends closer to the centre of the bounds."""
+        """A near U-turn to the side that strays least outside the bounds (ties: the one
+        ending closer to their centre)."""
         if self.bounds is None:
             centre = pose.xy
         else:
             x0, x1, y0, y1 = self.bounds
             centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
         options = [self._place(self._turn_back[side], pose, -1, "turn-back") for side in (-1, 1)]
-        return min(options, key=lambda a: float(np.linalg.norm(a.end.xy - centre)))
+        return min(options, key=lambda a: (round(float(self._violation(a.points).max()), 9),
+                                           float(np.linalg.norm(a.end.xy - centre))))
