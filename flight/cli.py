@@ -61,6 +61,15 @@ def build_parser() -> argparse.ArgumentParser:
                      help="kinematic: the paper's ideal point robot; twin: the MuJoCo "
                           "quadrotor (default)")
     fly.add_argument("--quiet", action="store_true", help="no per-step progress lines")
+    fly.add_argument("--rerun", nargs="+", default=["file"], metavar="MODE",
+                     help="file (flight.rrd in the run folder, default), spawn (a live "
+                          "viewer), connect URL (stream to a running viewer), off")
+
+    view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
+    view.add_argument("run", help="a run folder (or its flight.rrd)")
+    view.add_argument("--check", action="store_true",
+                      help="do not open a viewer: read the recording back and list what it "
+                           "holds (entity, rows, steps)")
 
     exp = sub.add_parser("experiment", help="the paper's planner comparisons (Table I, "
                          "Figures accRewExp and compTraj)")
@@ -82,76 +91,20 @@ def _make_link(kind: str, terrain, config, rng: np.random.Generator):
     return make_twin_link(terrain, config.altitude, rng)
 
 
-def _grid_predictions(result, terrain, n: int) -> dict[str, np.ndarray]:
-    """Ground truth and belief on terrain.grid(n): arrays of shape (n, n), metres."""
-    xg = terrain.grid(n)
-    post = result.belief.posterior(xg, grad=False)
-    truth = terrain.height(xg)
-    return {"xy": xg, "truth": truth.reshape(n, n), "mean": post.mean.reshape(n, n),
-            "std": post.std.reshape(n, n), "error": (post.mean - truth).reshape(n, n)}
-
-
-def write_reconstruction_ply(path: Path, grid: dict[str, np.ndarray], n: int) -> None:
-    """The belief mean on the n x n grid as a triangle mesh, vertices coloured by the belief
-    std (viridis, dark = certain)."""
-    import matplotlib
-    import trimesh
-
-    xy = grid["xy"]
-    vertices = np.column_stack([xy, grid["mean"].ravel()])
-    jj, ii = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
-    v00 = (jj * n + ii).ravel()
-    v10, v01, v11 = v00 + 1, v00 + n, v00 + n + 1
-    faces = np.concatenate([np.column_stack([v00, v10, v11]), np.column_stack([v00, v11, v01])])
-    std = grid["std"].ravel()
-    span = float(np.ptp(std))
-    level = (std - std.min()) / span if span > 0 else np.zeros_like(std)
-    colours = (matplotlib.colormaps["viridis"](level) * 255).astype(np.uint8)
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colours, process=False)
-    mesh.export(path)
-
-
-def plot_belief(path: Path, grid: dict[str, np.ndarray], terrain, result) -> None:
-    """belief.png: ground truth, belief mean, belief std and error, with the flown path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    x0, x1, y0, y1 = terrain.bounds
-    extent = (x0, x1, y0, y1)
-    lo = min(grid["truth"].min(), grid["mean"].min())
-    hi = max(grid["truth"].max(), grid["mean"].max())
-    err = float(np.abs(grid["error"]).max()) or 1.0
-    panels = [("ground truth (m)", grid["truth"], "viridis", lo, hi),
-              ("belief mean (m)", grid["mean"], "viridis", lo, hi),
-              ("belief std (m)", grid["std"], "magma", None, None),
-              ("error mean - truth (m)", grid["error"], "coolwarm", -err, err)]
-    fig, axes = plt.subplots(1, 4, figsize=(18, 4.4))
-    for ax, (title, data, cmap, vmin, vmax) in zip(axes, panels, strict=True):
-        im = ax.imshow(data, origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax)
-        ax.plot(result.path[:, 0], result.path[:, 1], "-", color="white", lw=1.2)
-        ax.plot(result.path[0, 0], result.path[0, 1], "o", color="white", mec="black", ms=6)
-        ax.set_title(title)
-        ax.set_xlabel("x east (m)")
-        ax.set_ylabel("y north (m)")
-        fig.colorbar(im, ax=ax, shrink=0.8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def _fly(args: argparse.Namespace) -> int:
+    from flight import report
     from flight.experiment import prepare_out_dir
     from flight.mission import (
         MissionConfig,
         build_planner,
         check_altitude,
+        evaluate,
         mission_streams,
         planner_index,
         run_mission,
         terrain_stream,
     )
+    from flight.viz import FlightRecorder, MissionViz
     from twin.models.terrain_gen import make_terrain
 
     flags = dict(terrain=args.terrain, terrain_size=args.terrain_size, planner=args.planner,
@@ -168,12 +121,17 @@ def _fly(args: argparse.Namespace) -> int:
                                                          planner_index(config.planner))
     planner = build_planner(config, planner_rng)
     (out / "observations.csv").unlink(missing_ok=True)  # a new flight starts a new log
+    viz_config = _viz_config(args.rerun, out)
     link = _make_link(args.link, terrain, config, sensor_rng)
+    mviz = MissionViz(FlightRecorder(viz_config, altitude=config.altitude), terrain)
 
     sim_time_s = [0.0]  # the link's simulated clock after the last action, if it has one
 
     def progress(rec) -> None:
         sim_time_s[0] = float(rec.samples.info.get("sim_time", sim_time_s[0]))
+        if mviz.recorder.enabled:
+            metrics = evaluate(rec.belief, terrain, config)
+            mviz.on_step(rec, {k: metrics[k] for k in ("rmse", "wrmse", "mnll")})
         if not args.quiet:
             print(f"step {rec.step:3d}/{config.steps}: reward {rec.reward:8.3f}, accumulated "
                   f"{rec.accumulated:9.3f}, planning {rec.planning_time_s:6.2f} s, "
@@ -186,8 +144,9 @@ def _fly(args: argparse.Namespace) -> int:
         link.land()
     finally:
         link.close()
+        mviz.close()
     wall = time.perf_counter() - t0
-    grid = _grid_predictions(result, terrain, config.grid)
+    grid = report.grid_predictions(result.belief, terrain, config.grid)
     rtf = _real_time_factor(link, sim_time_s[0])
     summary: dict[str, Any] = {
         **{k: result.metrics[k] for k in ("rmse", "wrmse", "mnll", "prior_rmse")},
@@ -205,11 +164,52 @@ def _fly(args: argparse.Namespace) -> int:
         "config": _json_config(config),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    write_reconstruction_ply(out / "reconstruction.ply", grid, config.grid)
-    plot_belief(out / "belief.png", grid, terrain, result)
+    report.write_reconstruction_ply(out / "reconstruction.ply", grid)
+    report.plot_belief(out / "belief.png", grid, terrain, result.path)
     print(f"RMSE {summary['rmse']:.4f} m (prior {summary['prior_rmse']:.4f} m), WRMSE "
           f"{summary['wrmse']:.4f} m, MNLL {summary['mnll']:.3f}; wrote {out}")
     return 0
+
+
+def _viz_config(words: list[str], out: Path):
+    """VizConfig from `--rerun MODE [URL]`."""
+    from flight.viz import VizConfig
+
+    mode, rest = words[0], words[1:]
+    if mode == "connect":
+        if len(rest) != 1:
+            raise UsageError("--rerun connect takes one URL, e.g. "
+                             "rerun+http://127.0.0.1:9876/proxy")
+        return VizConfig("connect", url=rest[0])
+    if rest:
+        raise UsageError(f"--rerun {mode} takes no further argument, got {' '.join(rest)}")
+    return VizConfig(mode, path=out / "flight.rrd" if mode == "file" else None)
+
+
+def _view(args: argparse.Namespace) -> int:
+    """Open (or with --check, list) a run's flight.rrd."""
+    import subprocess
+
+    path = Path(args.run)
+    if path.is_dir():
+        path = path / "flight.rrd"
+    if not path.is_file():
+        raise UsageError(f"no recording at {path} (fly with --rerun file to write one)")
+    if args.check:
+        from flight.viz import read_entities
+
+        try:
+            entities = read_entities(path)
+        except Exception as exc:  # rerun's reader raises its own kinds on a damaged file
+            raise UsageError(f"cannot read recording {path}: {exc}") from None
+        for name, info in sorted(entities.items()):
+            kind = "static" if info["static"] else f"{len(info['steps'])} steps"
+            print(f"{name}: {info['rows']} rows, {kind}")
+        return 0
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise UsageError("no display to open the viewer on; copy the file to a machine "
+                         f"with one and run `rerun {path}`, or use `bopomdp view --check`")
+    return subprocess.call([sys.executable, "-m", "rerun", str(path)])
 
 
 def _real_time_factor(link, sim_time_s: float) -> float | None:
@@ -239,6 +239,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command == "fly":
             return _fly(args)
+        if args.command == "view":
+            return _view(args)
         from flight import experiment
 
         return experiment.main(args)

@@ -34,7 +34,7 @@ from planner.actions import Action, ActionSet, Pose
 from planner.gp import GaussianProcess
 from planner.kernels import KERNELS
 from planner.metrics import mnll, rmse, wrmse
-from planner.planners import PLANNERS, PlannerConfig, make_planner
+from planner.planners import PLANNERS, Decision, PlannerConfig, make_planner
 from planner.reward import trajectory_reward
 from twin.models.terrain_gen import Terrain
 
@@ -294,7 +294,9 @@ class StepRecord:
 
     step: 1-based step number. pose: where the action started (estimated). reward: Eq.
     traj_val_belief of the action under the belief at planning time. accumulated: sum of
-    rewards up to this step. planning_time_s: wall time of planner.plan, seconds.
+    rewards up to this step. planning_time_s: wall time of planner.decide, seconds.
+    decision: the planner's candidates and their values. belief: the GP after this step's
+    observations (live: read it in the callback, do not keep it).
     """
 
     step: int
@@ -304,6 +306,8 @@ class StepRecord:
     accumulated: float
     planning_time_s: float
     samples: RangeSamples
+    decision: Decision | None = None
+    belief: GaussianProcess | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -376,7 +380,8 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
         for step in range(1, config.steps + 1):
             pose = link.pose()
             t0 = time.perf_counter()
-            action = planner.plan(belief, pose, actions)
+            decision = planner.decide(belief, pose, actions)
+            action = decision.action
             dt = time.perf_counter() - t0
             reward = action_reward(belief, action, config)
             samples = link.fly(action)
@@ -391,7 +396,8 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
             end = link.pose()
             path.append((end.x, end.y, end.heading))
             if on_step is not None:
-                on_step(StepRecord(step, pose, action, reward, total, dt, samples))
+                on_step(StepRecord(step, pose, action, reward, total, dt, samples, decision,
+                                   belief))
     except BaseException:
         # Failsafe: never leave a vehicle flying a stale spline; the original error wins.
         with contextlib.suppress(Exception):

@@ -58,11 +58,11 @@ class _Spy:
         self.inner, self.config = inner, config
         self.rewards, self.n_seen = [], []
 
-    def plan(self, belief, pose, actions):
-        action = self.inner.plan(belief, pose, actions)
-        self.rewards.append(action_reward(belief, action, self.config))
+    def decide(self, belief, pose, actions):
+        decision = self.inner.decide(belief, pose, actions)
+        self.rewards.append(action_reward(belief, decision.action, self.config))
         self.n_seen.append(belief.n)
-        return action
+        return decision
 
 
 def test_reward_is_taken_under_the_belief_at_planning_time():

@@ -134,16 +134,23 @@ class Terrain:
         and reconstruction export)."""
         import trimesh
 
-        ny, nx = self.shape
         xs, ys = self.node_xy()
-        gx, gy = np.meshgrid(xs, ys)
-        vertices = np.column_stack([gx.ravel(), gy.ravel(), self.heights.ravel()])
-        jj, ii = np.meshgrid(np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
-        v00 = (jj * nx + ii).ravel()
-        v10, v01, v11 = v00 + 1, v00 + nx, v00 + nx + 1
-        faces = np.concatenate([np.column_stack([v00, v10, v11]),
-                                np.column_stack([v00, v11, v01])])
+        vertices, faces = grid_mesh(xs, ys, self.heights)
         return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+
+
+def grid_mesh(xs: np.ndarray, ys: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (ny*nx, 3) and triangles (2 (ny-1)(nx-1), 3) of a surface z (ny, nx) over the
+    grid xs (nx,), ys (ny,), each cell split along its (i, j)-(i+1, j+1) diagonal as MuJoCo
+    splits heightfield cells; counter-clockwise seen from above."""
+    ny, nx = z.shape
+    gx, gy = np.meshgrid(xs, ys)
+    vertices = np.column_stack([gx.ravel(), gy.ravel(), np.asarray(z, dtype=float).ravel()])
+    jj, ii = np.meshgrid(np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
+    v00 = (jj * nx + ii).ravel()
+    v10, v01, v11 = v00 + 1, v00 + nx, v00 + nx + 1
+    faces = np.concatenate([np.column_stack([v00, v10, v11]), np.column_stack([v00, v11, v01])])
+    return vertices, faces
 
 
 # --- built-in generators ------------------------------------------------------------------
