@@ -1,0 +1,73 @@
+"""Real-time factor of the MuJoCo twin flying actions, beside the raw physics limit.
+
+Flies actions through `TwinLink.fly` (physics, controller, estimator, rangefinder; no
+planning) and times them, then times bare `mj_step` on the same compiled model in the same
+run, and prints both real-time factors and their ratio. Target: >= 100x real time on one
+core. The two are interleaved over several rounds and the best round of each is kept, so a
+busy machine slows both alike rather than skewing the ratio.
+
+    .venv/bin/python benchmarks/bench_twin.py [--terrain hills] [--actions 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import mujoco
+import numpy as np
+
+from flight.twin_link import TwinLink, make_twin_link
+from planner.actions import ActionSet, Pose
+from twin.models.terrain_gen import make_terrain
+
+
+def fly_rtf(link: TwinLink, aset: ActionSet, n_actions: int) -> float:
+    """Sim seconds per wall second over n_actions actions, turning to stay near the centre."""
+    sim_t0, wall0 = link.sim.time, time.perf_counter()
+    for i in range(n_actions):
+        actions = aset.actions(link.pose())
+        link.fly(actions[i % len(actions)])
+    return (link.sim.time - sim_t0) / (time.perf_counter() - wall0)
+
+
+def raw_rtf(model: mujoco.MjModel, altitude: float, n_steps: int) -> float:
+    """Sim seconds per wall second of bare mj_step at hover thrust, the physics limit."""
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
+    data.qpos[2] = altitude
+    wall0 = time.perf_counter()
+    mujoco.mj_step(model, data, n_steps)
+    return n_steps * model.opt.timestep / (time.perf_counter() - wall0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--terrain", default="hills")
+    ap.add_argument("--actions", type=int, default=20, help="actions per round")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--control-rate", type=float, default=50.0)
+    args = ap.parse_args()
+
+    terrain = make_terrain(args.terrain, np.random.default_rng(0))
+    altitude = float(np.max(terrain.heights)) + 1.5
+    link = make_twin_link(terrain, altitude, np.random.default_rng(1),
+                          control_rate=args.control_rate)
+    link.start(Pose(*terrain.centre, 0.0), altitude)
+    x0, x1, y0, y1 = terrain.bounds
+    aset = ActionSet(length=1.0, bounds=(x0, x1, y0, y1), margin=1.0)
+    fly, raw = [], []
+    for _ in range(args.rounds):
+        fly.append(fly_rtf(link, aset, args.actions))
+        raw.append(raw_rtf(link.model, altitude, 20_000))
+    best_fly, best_raw = max(fly), max(raw)
+    print(f"terrain {terrain.name} {terrain.shape[1]}x{terrain.shape[0]} hfield, control "
+          f"{args.control_rate:.0f} Hz, physics {1 / link.model.opt.timestep:.0f} Hz")
+    print(f"fly actions (physics+control+estimation+rangefinder): {best_fly:8.1f} x real time")
+    print(f"raw mj_step, same model (the limit):                  {best_raw:8.1f} x real time")
+    print(f"ratio fly / raw: {best_fly / best_raw:.3f}   target >= 100x real time: "
+          f"{'met' if best_fly >= 100 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()

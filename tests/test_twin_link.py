@@ -1,0 +1,198 @@
+"""TwinLink end to end: hover, tracking, wind, repeatability, samples, options."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flight.link import RangeSamples
+from flight.twin_link import TwinLink, make_twin_link
+from planner.actions import ActionSet, Pose
+from twin.models.terrain_gen import make_terrain
+from twin.sim import WindConfig
+
+ALT = 3.0
+
+
+@pytest.fixture(scope="module")
+def hills():
+    return make_terrain("hills", np.random.default_rng(0))
+
+
+def _hover_altitudes(link: TwinLink, seconds: float) -> np.ndarray:
+    """True altitude after each 0.1 s of hold(), metres, shape (n,)."""
+    link.start(Pose(0.0, 0.0, 0.0), ALT)
+    out = []
+    for _ in range(int(round(seconds / 0.1))):
+        link.hold(0.1)
+        out.append(link.true_state().position[2])
+    return np.array(out)
+
+
+def test_hover_on_true_state_holds_altitude_within_2cm(hills):
+    # In gusty wind (0.5 m/s std, vertical too), flying on the true state: the controller's
+    # own hold, within 2 cm (measured ~2 mm; the brief's bound).
+    wind = WindConfig(steady=(1.0, 0.0, 0.0), gust_sigma=0.5, gust_tau=1.0)
+    link = make_twin_link(hills, ALT, np.random.default_rng(2), feedback="truth", wind=wind)
+    z = _hover_altitudes(link, 10.0)
+    assert np.max(np.abs(z - ALT)) < 0.02
+
+
+def test_hover_on_estimate_holds_altitude_within_10cm(hills):
+    # On the Kalman estimate: the PTAM noise filtered (~1.5 cm) plus its unobservable drift
+    # (0.005 m/sqrt(s): ~2 cm after 20 s): within 10 cm, the brief's bound (~4 sigma).
+    link = make_twin_link(hills, ALT, np.random.default_rng(3))
+    z = _hover_altitudes(link, 20.0)
+    assert np.max(np.abs(z - ALT)) < 0.10
+
+
+@pytest.mark.parametrize("feedback", ["truth", "estimate"])
+def test_tracks_each_of_the_five_actions(hills, feedback):
+    # RMS of true position minus reference over each action, from hover and then action after
+    # action, under 10 cm without wind. Measured ~1.5-3 cm on the truth, ~5 cm on the
+    # estimate (which carries the estimator's error); drift off so a slow PTAM bias does not
+    # count as a controller error.
+    aset = ActionSet(length=1.0)
+    for index in range(aset.size):
+        link = make_twin_link(hills, ALT, np.random.default_rng(index), feedback=feedback,
+                              ptam_drift=0.0)
+        link.start(Pose(-1.0, 0.0, 0.0), ALT)
+        for _ in range(2):
+            action = aset.all_actions(link.pose())[index]
+            samples = link.fly(action)
+            assert samples.info["tracking_rms"] < 0.10, (index, samples.info)
+        # And the vehicle really went along the action: end near the action's end point.
+        assert np.linalg.norm(link.true_state().position[:2] - action.end.xy) < 0.15
+
+
+def test_wind_really_perturbs_the_vehicle(hills):
+    action = ActionSet(length=1.0).all_actions(Pose(0.0, 0.0, 0.0))[2]
+
+    def flown(wind: WindConfig) -> np.ndarray:
+        link = make_twin_link(hills, ALT, np.random.default_rng(4), wind=wind)
+        link.start(Pose(0.0, 0.0, 0.0), ALT)
+        return link.fly(action).info["true_position"]
+
+    calm = flown(WindConfig())
+    windy = flown(WindConfig(steady=(0.0, 4.0, 0.0)))
+    gusty = flown(WindConfig(gust_sigma=2.0, gust_tau=0.5))
+    # A 4 m/s crosswind is 0.04 N of drag on a 0.26 N vehicle: it pushes the vehicle
+    # downwind (+y) by centimetres before the integral term catches up. Same seed, so
+    # without the wind the two flights would be identical.
+    assert np.mean(windy[:, 1] - calm[:, 1]) > 0.01
+    assert np.max(np.linalg.norm(gusty - calm, axis=1)) > 0.005
+
+
+def test_same_seed_same_samples_bit_for_bit(hills):
+    wind = WindConfig(steady=(0.5, 0.0, 0.0), gust_sigma=0.3)
+
+    def run(seed: int) -> list[RangeSamples]:
+        link = make_twin_link(hills, ALT, np.random.default_rng(seed), wind=wind)
+        link.start(Pose(0.0, 0.0, 0.3), ALT)
+        aset = ActionSet(length=1.0)
+        return [link.fly(aset.all_actions(link.pose())[i]) for i in (0, 3, 2)]
+
+    a, b, c = run(5), run(5), run(6)
+    for x, y in zip(a, b, strict=True):
+        for name in ("xy", "z", "valid", "t", "range_m"):
+            np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
+        np.testing.assert_array_equal(x.info["true_position"], y.info["true_position"])
+    assert not np.array_equal(a[0].range_m, c[0].range_m, equal_nan=True)
+
+
+def test_samples_are_at_the_action_points_and_from_the_estimate(hills):
+    link = make_twin_link(hills, ALT, np.random.default_rng(8), ptam_drift=0.0)
+    link.start(Pose(1.0, 1.0, 0.5), ALT)
+    aset = ActionSet(length=1.0)
+    for _ in range(3):
+        action = aset.all_actions(link.pose())[1]
+        s = link.fly(action)
+        assert len(s.z) == len(action.points) == 8
+        assert np.all(np.diff(s.t) > 0)
+        # The sensor fires where the vehicle is at each sample point (within the tracking
+        # error and one 20 ms control tick at 1 m/s: 2 cm + a few cm).
+        np.testing.assert_allclose(s.info["true_position"][:, :2], action.points, atol=0.08)
+        good_xy, good_z = s.good
+        assert len(good_z) >= 5  # 1 % dropouts: losing 4 of 8 is ~1e-6 likely
+        # Ground heights from the estimated pose: within a few cm of the truth (estimate error
+        # ~1.5 cm, the 3 degree cone ~1-3 cm on slopes, 2 cm sensor noise): 15 cm is > 4 sigma.
+        truth = hills.height(good_xy)
+        assert np.max(np.abs(good_z - truth)) < 0.15
+        # What the viewer draws: rays from the estimated sensor position, a 10 Hz pose trace.
+        assert s.info["ray_origins"].shape == (8, 3)
+        assert s.info["trace"]["est_quat"].shape[1] == 4
+        assert len(s.info["trace"]["t"]) >= 10 * s.info["duration"]
+        # The ground points are the estimate's, not the truth's.
+        assert not np.allclose(s.info["estimated_position"], s.info["true_position"])
+
+
+def test_pose_land_and_state_access(hills):
+    link = make_twin_link(hills, ALT, np.random.default_rng(9))
+    link.start(Pose(2.0, -1.0, 1.0), ALT)
+    pose = link.pose()
+    # The estimated pose after settling: PTAM accuracy (3 cm) and the commanded heading.
+    assert np.hypot(pose.x - 2.0, pose.y + 1.0) < 0.1
+    assert abs(pose.heading - 1.0) < 0.05
+    est, true = link.estimated_state(), link.true_state()
+    assert est.position.shape == true.position.shape == (3,)
+    link.land()
+    ground = float(hills.height(link.true_state().position[None, :2])[0])
+    # On the ground: the frame's bottom is 6 mm under the centre of mass.
+    assert link.true_state().position[2] - ground < 0.05
+    assert np.linalg.norm(link.true_state().velocity) < 0.05
+    with pytest.raises(RuntimeError):
+        link.fly(ActionSet().all_actions(link.pose())[0])
+    link.close()
+
+
+def test_options_and_validation(hills):
+    link = make_twin_link(hills, ALT, np.random.default_rng(0), speed=0.5, sensor="ir",
+                          ptam_sigma=0.05, wind=(1.0, 0.0, 0.0), control_rate=100.0)
+    assert link.config.speed == 0.5 and link.config.rangefinder.name == "ir"
+    assert link.config.estimator.ptam_sigma == 0.05
+    assert link.config.wind.steady == (1.0, 0.0, 0.0)
+    assert link.nstep == 5
+    # A bare number is a steady wind towards +x.
+    assert make_twin_link(hills, ALT, np.random.default_rng(0), wind=2.0).config.wind.steady \
+        == (2.0, 0.0, 0.0)
+    with pytest.raises(TypeError, match="unknown option"):
+        make_twin_link(hills, ALT, np.random.default_rng(0), warp_drive=True)
+    with pytest.raises(ValueError, match="does not clear"):
+        make_twin_link(hills, 0.5, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="does not divide"):
+        make_twin_link(hills, ALT, np.random.default_rng(0), control_rate=300.0)
+
+
+def test_only_sharp_actions_are_slowed(hills):
+    link = make_twin_link(hills, ALT, np.random.default_rng(0))
+    aset = ActionSet(length=1.0)
+    # The five 1 m actions peak at 3.5 m/s^2 at 1 m/s, under the 4 m/s^2 default: cruise.
+    assert all(link.action_speed(a) == 1.0 for a in aset.all_actions(Pose(0, 0, 0)))
+    # The U-turn needs more: flown slower so that v^2 kappa_max is exactly the limit.
+    turn_back = aset.turn_back(Pose(0, 0, 0))
+    v = link.action_speed(turn_back)
+    assert 0.5 < v < 1.0
+    link.start(Pose(0.0, 0.0, 0.0), ALT)
+    assert link.fly(turn_back).info["speed"] == v
+
+
+@pytest.mark.parametrize("name", ["props", "diagonal"])
+def test_link_readings_noise_free_equal_trimesh(name):
+    # Through the whole flight loop (sampling mid-tick, kinematics refreshed): with a single
+    # ray, no noise and no dropouts, every reading equals a trimesh cast from the true sensor
+    # pose within 1 mm (float32 heights in MuJoCo's hfield).
+    terrain = make_terrain(name, np.random.default_rng(1))
+    alt = float(terrain.heights.max()) + 1.0
+    link = make_twin_link(terrain, alt, np.random.default_rng(2), cone_deg=0.0,
+                          range_sigma=0.0, dropout=0.0)
+    link.start(Pose(*terrain.centre, 0.4), alt)
+    mesh = terrain.to_mesh()
+    aset = ActionSet(length=0.5)
+    for index in (0, 4, 2):
+        s = link.fly(aset.all_actions(link.pose())[index])
+        origin, axis = s.info["true_sensor_origin"], s.info["true_sensor_axis"]
+        locs, idx, _ = mesh.ray.intersects_location(origin, axis, multiple_hits=False)
+        assert s.valid.all() and sorted(idx) == list(range(len(s.z)))
+        expected = np.empty(len(s.z))
+        expected[idx] = np.linalg.norm(locs - origin[idx], axis=1)
+        np.testing.assert_allclose(s.range_m, expected, atol=1e-3)
