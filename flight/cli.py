@@ -88,7 +88,10 @@ def _make_link(kind: str, terrain, config, rng: np.random.Generator):
     except ImportError as exc:
         raise UsageError(f"the MuJoCo twin link is not available ({exc}); "
                          f"use --link kinematic") from None
-    return make_twin_link(terrain, config.altitude, rng)
+    # One home for the sensor noise and the speed: the mission config (the belief's
+    # noise_var defaults to noise_std^2, so the GP knows the sensor it is fed by).
+    return make_twin_link(terrain, config.altitude, rng, range_sigma=config.noise_std,
+                          speed=config.speed)
 
 
 def _fly(args: argparse.Namespace) -> int:

@@ -234,12 +234,16 @@ def make_action_set(config: MissionConfig, terrain: Terrain) -> ActionSet:
                      margin=float(config.margin) + 0.8 * float(config.action_length))
 
 
+MIN_CLEARANCE_M = 0.3  # the twin's own floor (TwinConfig.min_clearance); a real drone's too
+
+
 def check_altitude(config: MissionConfig, terrain: Terrain) -> None:
-    """MissionError unless the flight altitude clears the highest point of the terrain."""
+    """MissionError unless the flight altitude clears the highest point of the terrain by
+    MIN_CLEARANCE_M metres."""
     top = float(np.max(terrain.heights))
-    if config.altitude <= top:
+    if config.altitude < top + MIN_CLEARANCE_M:
         raise MissionError(f"flight altitude {config.altitude} m is below the terrain "
-                           f"(highest point {top:.3f} m)")
+                           f"(highest point {top:.3f} m) plus {MIN_CLEARANCE_M} m clearance")
 
 
 def draw_start_pose(terrain: Terrain, margin: float, rng: np.random.Generator,
