@@ -88,16 +88,18 @@ def test_bad_action_sets_are_refused():
 
 
 def test_a_long_random_walk_never_leaves_the_area():
-    # The mission's rule: action bounds 0.8 L inside the mapped area. A random walk of
-    # 2000 actions (turn-backs included) keeps every sample inside the area.
+    # The mission's rule: action bounds half an action length inside the mapped area. From
+    # any pose the offered actions reach, a turn-back then stays inside: random walks of
+    # 5 x 2000 actions (turn-backs included) keep every sample inside the area.
     area = 5.0
-    s = ActionSet(bounds=(-area, area, -area, area), margin=0.8)
-    rng = np.random.default_rng(0)
-    pose = Pose(0.0, 0.0, 0.0)
+    s = ActionSet(bounds=(-area, area, -area, area), margin=0.5)
     worst = 0.0
-    for _ in range(2000):
-        offered = s.actions(pose)
-        a = offered[int(rng.integers(len(offered)))]
-        worst = max(worst, float(np.abs(a.points).max()))
-        pose = a.end
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        pose = Pose(0.0, 0.0, 0.0)
+        for _ in range(2000):
+            offered = s.actions(pose)
+            a = offered[int(rng.integers(len(offered)))]
+            worst = max(worst, float(np.abs(a.points).max()))
+            pose = a.end
     assert worst <= area
