@@ -3,7 +3,9 @@
 Flies actions through `TwinLink.fly` (physics, controller, estimator, rangefinder; no
 planning) and times them, then times bare `mj_step` on the same compiled model in the same
 run, and prints both real-time factors and their ratio. Target: >= 100x real time on one
-core. The two are interleaved over several rounds and the best round of each is kept, so a
+core. Then flies the same short `bopomdp fly` mission with rerun logging to a file and with
+`--rerun off` and prints the logging overhead. Target (issue 5): at most 10% of wall time.
+The runs are interleaved over several rounds and the best round of each is kept, so a
 busy machine slows both alike rather than skewing the ratio.
 
     .venv/bin/python benchmarks/bench_twin.py [--terrain hills] [--actions 20]
@@ -12,11 +14,15 @@ busy machine slows both alike rather than skewing the ratio.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import tempfile
 import time
 
 import mujoco
 import numpy as np
 
+from flight.cli import main as bopomdp
 from flight.twin_link import TwinLink, make_twin_link
 from planner.actions import ActionSet, Pose
 from twin.models.terrain_gen import make_terrain
@@ -41,12 +47,36 @@ def raw_rtf(model: mujoco.MjModel, altitude: float, n_steps: int) -> float:
     return n_steps * model.opt.timestep / (time.perf_counter() - wall0)
 
 
+def mission_wall_time(rerun: str, steps: int, out: str) -> float:
+    """Wall seconds of one `bopomdp fly` (twin, myopic planner so planning is negligible)."""
+    argv = ["fly", "--steps", str(steps), "--planner", "myopic", "--seed", "3", "--out", out,
+            "--quiet", "--rerun", rerun]
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        status = bopomdp(argv)
+    if status != 0:
+        raise SystemExit(f"bopomdp fly failed with status {status}")
+    return time.perf_counter() - t0
+
+
+def logging_overhead(steps: int, rounds: int) -> tuple[float, float]:
+    """Best-of-rounds wall time of the same flight with and without the rerun file."""
+    with_log, without = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(rounds):
+            without.append(mission_wall_time("off", steps, f"{tmp}/off{i}"))
+            with_log.append(mission_wall_time("file", steps, f"{tmp}/file{i}"))
+    return min(with_log), min(without)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--terrain", default="hills")
     ap.add_argument("--actions", type=int, default=20, help="actions per round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--control-rate", type=float, default=50.0)
+    ap.add_argument("--mission-steps", type=int, default=10,
+                    help="steps of the flight timed with and without logging")
     args = ap.parse_args()
 
     terrain = make_terrain(args.terrain, np.random.default_rng(0))
@@ -67,6 +97,11 @@ def main() -> None:
     print(f"raw mj_step, same model (the limit):                  {best_raw:8.1f} x real time")
     print(f"ratio fly / raw: {best_fly / best_raw:.3f}   target >= 100x real time: "
           f"{'met' if best_fly >= 100 else 'NOT met'}")
+    logged, bare = logging_overhead(args.mission_steps, args.rounds)
+    overhead = logged / bare - 1.0
+    print(f"bopomdp fly, {args.mission_steps} steps: {bare:.2f} s with --rerun off, "
+          f"{logged:.2f} s writing flight.rrd: logging costs {overhead * 100:.1f}% "
+          f"(target <= 10%: {'met' if overhead <= 0.10 else 'NOT met'})")
 
 
 if __name__ == "__main__":

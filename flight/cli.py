@@ -57,13 +57,43 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--seed", type=int, default=None, help="seed of every random stream")
     fly.add_argument("--config", default=None, help="mission TOML (flags override it)")
     fly.add_argument("--out", default=None, help="run folder (default runs/fly-TIME)")
-    fly.add_argument("--link", choices=("kinematic", "twin"), default="twin",
+    fly.add_argument("--link", type=_link_kind, default="twin",
                      help="kinematic: the paper's ideal point robot; twin: the MuJoCo "
-                          "quadrotor (default)")
+                          "quadrotor (default); or a MAVLink vehicle: mavlink://HOST:PORT, "
+                          "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, /dev/TTY:BAUD")
+    # Issue 6: MAVLink link options (flight/mavlink_link.py).
+    fly.add_argument("--signing-key", default=None, metavar="FILE",
+                     help="MAVLink 2 signing key: a 32-byte file, or a passphrase file "
+                          "(SHA-256); unsigned frames are then refused")
+    fly.add_argument("--link-timeout", type=float, default=10.0, metavar="S",
+                     help="seconds to wait for the vehicle's heartbeat and acks (default 10)")
     fly.add_argument("--quiet", action="store_true", help="no per-step progress lines")
     fly.add_argument("--rerun", nargs="+", default=["file"], metavar="MODE",
                      help="file (flight.rrd in the run folder, default), spawn (a live "
                           "viewer), connect URL (stream to a running viewer), off")
+    # Issue 8: fault injection and crash recovery (twin/faults.py, flight/resume.py).
+    fly.add_argument("--fault", action="append", default=None, metavar="NAME[:PARAMS]",
+                     help="inject a twin fault (repeatable): NAME[:start=S,duration=D,"
+                          "strength=X] or NAME:S,D,X; S and D in sim seconds. Names: "
+                          "pose-loss, pose-jump, range-dropout, range-spikes, range-stuck, "
+                          "wind-gust, motor-weak (docs/faults.md)")
+    fly.add_argument("--resume", default=None, metavar="RUN_DIR",
+                     help="continue the interrupted flight in RUN_DIR (its run.json, "
+                          "steps.csv and observations.csv) to its total number of steps")
+
+    # Issue 6: the twin as a MAVLink vehicle (flight/sitl.py).
+    sitl = sub.add_parser("sitl", help="run the MuJoCo twin as a PX4-like MAVLink vehicle")
+    sitl.add_argument("--terrain", default="hills", help="terrain name or file (default hills)")
+    sitl.add_argument("--terrain-size", default=None, help="WIDTHxDEPTH in metres")
+    sitl.add_argument("--seed", type=int, default=0, help="terrain and sensor seed (default 0)")
+    sitl.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1)")
+    sitl.add_argument("--port", type=int, default=14540, help="UDP port (default 14540)")
+    sitl.add_argument("--speed", type=float, default=1.0, help="times real time (default 1)")
+    sitl.add_argument("--start", default=None, metavar="X,Y", help="where the vehicle stands")
+    sitl.add_argument("--signing-key", default=None, metavar="FILE", help="as for fly")
+    sitl.add_argument("--duration", type=float, default=None, help="exit after S wall seconds")
+    sitl.add_argument("--stats", default=None, metavar="FILE",
+                      help="write setpoint timing and bad-frame counts as JSON on exit")
 
     view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
     view.add_argument("run", help="a run folder (or its flight.rrd)")
@@ -71,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="do not open a viewer: read the recording back and list what it "
                            "holds (entity, rows, steps)")
 
+    from flight import campaign
+
+    campaign.add_arguments(sub.add_parser("faults", help="the fault campaign: every fault "
+                                          "at a few strengths over seeds; docs/faults.md"))
     exp = sub.add_parser("experiment", help="the paper's planner comparisons (Table I, "
                          "Figures accRewExp and compTraj)")
     experiment.add_arguments(exp)
@@ -78,9 +112,73 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # --- fly ---------------------------------------------------------------------------------------
-def _make_link(kind: str, terrain, config, rng: np.random.Generator):
+def _link_kind(text: str) -> str:
+    """--link: kinematic, twin or a MAVLink address (checked by parse_link_spec)."""
+    if text in ("kinematic", "twin"):
+        return text
+    from flight.mavlink_link import parse_link_spec
+
+    try:
+        parse_link_spec(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+_LINK_ARGS: dict[str, Any] = {}  # issue 6: --signing-key / --link-timeout, set by _fly
+
+
+def _make_mavlink_link(spec: str, terrain, config, faults=()):
+    """Issue 6: a MavlinkLink to `spec` with the geofence around the terrain."""
+    from flight.mavlink_link import MavlinkConfig, MavlinkLink, load_signing_key
+
+    if faults:
+        raise UsageError("--fault needs the twin (--link twin)")
+    timeout = float(_LINK_ARGS.get("link_timeout") or 10.0)
+    if not timeout > 0:
+        raise UsageError(f"--link-timeout must be > 0, got {timeout}")
+    key_path = _LINK_ARGS.get("signing_key")
+    key = load_signing_key(key_path) if key_path else None
+    return MavlinkLink(spec, terrain.bounds, MavlinkConfig(link_timeout=timeout,
+                                                           speed=config.speed), key)
+
+
+def _sitl(args: argparse.Namespace) -> int:
+    """Issue 6: `bopomdp sitl`."""
+    from flight.mavlink_link import load_signing_key
+    from flight.mission import terrain_stream
+    from flight.sitl import serve
+    from twin.models.terrain_gen import make_terrain
+
+    if not 0 < args.port < 65536:
+        raise UsageError(f"--port must be in 1..65535, got {args.port}")
+    if not args.speed > 0:
+        raise UsageError(f"--speed must be > 0, got {args.speed}")
+    start = None
+    if args.start is not None:
+        try:
+            x, y = (float(v) for v in args.start.split(","))
+        except ValueError:
+            raise UsageError(f"--start takes X,Y in metres, got {args.start!r}") from None
+        start = (x, y)
+    terrain = make_terrain(args.terrain, terrain_stream(args.seed), args.terrain_size)
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+    print(f"sitl: {args.terrain} twin on udp {args.host}:{args.port} at {args.speed:g}x real "
+          f"time{' (signed)' if key else ''}", flush=True)
+    stats = serve(terrain, args.port, args.host, args.speed, key, start, args.seed,
+                  args.duration, Path(args.stats) if args.stats else None)
+    print(f"sitl: {stats.setpoints} setpoints, {stats.bad_frames} bad frames", flush=True)
+    return 0
+
+
+def _make_link(kind: str, terrain, config, rng: np.random.Generator, faults=()):
+    if kind not in ("kinematic", "twin"):  # issue 6
+        return _make_mavlink_link(kind, terrain, config, faults)
     if kind == "kinematic":
         from flight.kinematic import KinematicLink
+
+        if faults:
+            raise UsageError("--fault needs the twin (--link twin)")
 
         return KinematicLink(terrain, config.noise_std, rng, speed=config.speed)
     try:
@@ -91,7 +189,7 @@ def _make_link(kind: str, terrain, config, rng: np.random.Generator):
     # One home for the sensor noise and the speed: the mission config (the belief's
     # noise_var defaults to noise_std^2, so the GP knows the sensor it is fed by).
     return make_twin_link(terrain, config.altitude, rng, range_sigma=config.noise_std,
-                          speed=config.speed)
+                          speed=config.speed, faults=tuple(faults))
 
 
 def _fly(args: argparse.Namespace) -> int:
@@ -113,19 +211,34 @@ def _fly(args: argparse.Namespace) -> int:
     flags = dict(terrain=args.terrain, terrain_size=args.terrain_size, planner=args.planner,
                  steps=args.steps, depth=args.depth, kappa=args.kappa, kernel=args.kernel,
                  seed=args.seed)
-    if args.config is not None:
+    resume, faults, link_kind, stored = _resume_and_faults(args)  # issue 8
+    if stored is not None:
+        config = MissionConfig.from_dict(stored, source=f"{args.resume}/run.json", **flags)
+    elif args.config is not None:
         config = MissionConfig.from_toml(args.config, **flags)
     else:
         config = MissionConfig().override(**flags)
     terrain = make_terrain(config.terrain, terrain_stream(config.seed), config.terrain_size)
     check_altitude(config, terrain)
-    out = prepare_out_dir(args.out or f"runs/fly-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = prepare_out_dir(args.resume or args.out
+                          or f"runs/fly-{time.strftime('%Y%m%d-%H%M%S')}")
     start_rng, planner_rng, sensor_rng = mission_streams(config.seed, 0,
                                                          planner_index(config.planner))
     planner = build_planner(config, planner_rng)
-    (out / "observations.csv").unlink(missing_ok=True)  # a new flight starts a new log
     viz_config = _viz_config(args.rerun, out)
-    link = _make_link(args.link, terrain, config, sensor_rng)
+    if resume is None:
+        from flight.resume import write_run_info
+
+        (out / "observations.csv").unlink(missing_ok=True)  # a new flight starts a new log
+        (out / "steps.csv").unlink(missing_ok=True)
+        write_run_info(out, {"config": _json_config(config), "link": link_kind,
+                             "faults": [str(f) for f in faults]})
+    elif viz_config.path is not None:  # keep the interrupted flight's recording
+        from dataclasses import replace
+
+        viz_config = replace(viz_config, path=out / "flight-resume.rrd")
+    _LINK_ARGS.update(signing_key=args.signing_key, link_timeout=args.link_timeout)  # issue 6
+    link = _make_link(link_kind, terrain, config, sensor_rng, faults)
     mviz = MissionViz(FlightRecorder(viz_config, altitude=config.altitude), terrain)
 
     sim_time_s = [0.0]  # the link's simulated clock after the last action, if it has one
@@ -142,8 +255,10 @@ def _fly(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
+        from flight.defence import DefenceConfig
+
         result = run_mission(config, link, planner, terrain, start_rng, out_dir=out,
-                             on_step=progress)
+                             on_step=progress, defence=DefenceConfig(), resume=resume)
         link.land()
     finally:
         link.close()
@@ -158,11 +273,15 @@ def _fly(args: argparse.Namespace) -> int:
         "steps": int(config.steps),
         "reconstruction_error_mean": float(np.mean(grid["error"])),
         "reconstruction_error_var": float(np.var(grid["error"])),
-        "accumulated_reward": float(result.accumulated[-1]),
+        "accumulated_reward": float(result.accumulated[-1]) if len(result.accumulated) else 0.0,
+        "steps_flown": int(len(result.rewards)),
         "rewards": [float(r) for r in result.rewards],
         "path": result.path.tolist(),
         "observations": int(len(result.samples_z)),
-        "link": args.link,
+        "link": link_kind,
+        "status": result.status,
+        "rejected": result.rejected,
+        "faults": [str(f) for f in faults],
         "wall_time_s": wall,
         "config": _json_config(config),
     }
@@ -172,6 +291,23 @@ def _fly(args: argparse.Namespace) -> int:
     print(f"RMSE {summary['rmse']:.4f} m (prior {summary['prior_rmse']:.4f} m), WRMSE "
           f"{summary['wrmse']:.4f} m, MNLL {summary['mnll']:.3f}; wrote {out}")
     return 0
+
+
+def _resume_and_faults(args: argparse.Namespace):
+    """(ResumeState or None, faults, link kind, stored config dict or None) from --resume
+    and --fault (issue 8). A resumed flight keeps its run.json link and, unless --fault is
+    given again, its faults."""
+    from twin.faults import parse_fault
+
+    faults = tuple(parse_fault(f) for f in args.fault or ())
+    if args.resume is None:
+        return None, faults, args.link, None
+    from flight.resume import load_resume, read_run_info
+
+    info = read_run_info(args.resume)
+    if not faults:
+        faults = tuple(parse_fault(f) for f in info.get("faults", []))
+    return load_resume(args.resume), faults, info["link"], info["config"]
 
 
 def _viz_config(words: list[str], out: Path):
@@ -244,6 +380,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _fly(args)
         if args.command == "view":
             return _view(args)
+        if args.command == "sitl":  # issue 6
+            return _sitl(args)
+        if args.command == "faults":
+            from flight import campaign
+
+            return campaign.main(args)
         from flight import experiment
 
         return experiment.main(args)

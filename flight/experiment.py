@@ -2,16 +2,23 @@
 experiments").
 
 `bopomdp experiment` runs every (planner, trial) of the second experiment (Figure
-twoPitsTerrain: two pits, 50 steps, 50 trials, kappa = 5) on a local process pool and
-writes, into the output folder:
+twoPitsTerrain: two pits, 50 steps, 50 trials, kappa = 5) on a local process pool (or, with
+`--executor ray [--address auto|ray://HOST:PORT]`, one Ray task per run; flight.executors)
+and writes, into the output folder:
 
 - trials.csv: one row per planner, trial and step (pose after the step, reward, accumulated
   reward) with that trial's final RMSE, WRMSE, MNLL repeated on each row;
 - summary.json: per planner mean and 95 % t-interval of RMSE, WRMSE, MNLL and final
   accumulated reward, the share of trials that sampled both pits, a paired BO-POMDP vs
-  myopic comparison over the same start poses, the wall time and the config;
+  myopic comparison over the same start poses, the runs that failed (after `--retries`)
+  with their errors, the wall time, workers, executor and the config;
 - table1.md: Table I with our numbers beside the paper's;
 - accumulated_reward.png: Figure accRewExp, mean accumulated reward per step with 95 % bands.
+
+The run is crash-safe: config.json records the experiment and results/trials.jsonl gets
+one line per finished run as it finishes, so `--resume DIR` continues an interrupted run
+to the same files. `--sweep sweep.toml` runs a grid of experiments, one sub-folder each,
+with a combined sweep.md / sweep.csv / sweep.json (flight.sweep).
 
 `--figure behaviour` instead draws Figure compTraj: the myopic explorer's and the myopic
 planner's paths over the diagonal terrain, 35 steps each, into behaviour.png.
@@ -19,8 +26,9 @@ planner's paths over the diagonal terrain, 35 steps each, into behaviour.png.
 Reproducibility: trial i starts from a pose drawn from a stream seeded by (seed, trial)
 only, the same for every planner; each (planner, trial) gets its planner and sensor streams
 from SeedSequence([seed, trial, planner_index]) (flight.mission.mission_streams). Every run
-is done in a spawned worker process with single-threaded BLAS, so the files are the same
-whatever the number of workers (except summary.json's wall_time_s and workers).
+is done in a worker process with single-threaded BLAS, so the files are the same whatever
+the number of workers or the executor (except summary.json's wall_time_s, workers and
+executor).
 """
 
 from __future__ import annotations
@@ -28,21 +36,18 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
-import json
 import math
 import os
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
+from flight.executors import EXECUTORS, RunOptions
 from flight.kinematic import KinematicLink
 from flight.mission import (
     ConfigError,
@@ -125,7 +130,8 @@ class TrialResult:
     (steps,). metrics: rmse, wrmse (m), mnll (nats), prior_rmse (m). both_pits: whether it
     sampled within pit_radius of every pit (None when the terrain has no pits to find).
     planning_time_s: per step (steps,), wall time, not written to the deterministic files.
-    samples_xy: observation points, metres, (n, 2).
+    samples_xy: observation points, metres, (n, 2); None when read back from a run folder's
+        results log (which does not store them).
     """
 
     planner: str
@@ -136,7 +142,7 @@ class TrialResult:
     metrics: dict[str, float]
     both_pits: bool | None
     planning_time_s: np.ndarray
-    samples_xy: np.ndarray
+    samples_xy: np.ndarray | None
 
 
 # --- terrain helpers ---------------------------------------------------------------------------
@@ -210,72 +216,26 @@ def run_trial(config: ExperimentConfig, planner: str, trial: int) -> TrialResult
                        result.metrics, both, result.planning_time_s, result.samples_xy)
 
 
-def _limit_threads() -> None:
-    """Worker initialiser: one BLAS thread per process (no oversubscription of the cores,
-    and the same floating-point reductions in every worker)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # the environment variables set by _single_thread_env suffice
-        return
-    threadpool_limits(limits=1)
+class TrialFailure(RuntimeError):
+    """Some (planner, trial) still failed after its retries (run_trials only; run_experiment
+    reports failures in summary.json instead)."""
 
 
-@contextmanager
-def _single_thread_env():
-    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-    saved = {k: os.environ.get(k) for k in keys}
-    os.environ.update({k: "1" for k in keys})
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+def run_trials(config: ExperimentConfig, progress: bool = True,
+               options: RunOptions | None = None) -> list[TrialResult]:
+    """Every (planner, trial) on the executor `options` names (default: a local process pool
+    of config.workers), nothing written; sorted by planner order then trial. TrialFailure
+    if a run fails after its retries."""
+    from flight.sweep import RunPlan, _from_record, execute
 
-
-class _Progress:
-    """A one-line progress bar on stderr."""
-
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.done, self.enabled = total, 0, enabled
-        self.t0 = time.perf_counter()
-
-    def tick(self, label: str) -> None:
-        self.done += 1
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.t0
-        eta = elapsed / self.done * (self.total - self.done)
-        width = 30
-        filled = int(width * self.done / self.total)
-        sys.stderr.write(f"\rexperiment [{'#' * filled}{'.' * (width - filled)}] "
-                         f"{self.done}/{self.total} runs, {elapsed:.0f} s, ETA {eta:.0f} s "
-                         f"({label})   ")
-        if self.done == self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-
-def run_trials(config: ExperimentConfig, progress: bool = True) -> list[TrialResult]:
-    """Every (planner, trial) on a spawned process pool; sorted by planner order then trial."""
-    jobs = [(p, t) for p in config.planners for t in range(config.trials)]
-    bar = _Progress(len(jobs), progress)
-    results: dict[tuple[str, int], TrialResult] = {}
-    with _single_thread_env(), ProcessPoolExecutor(
-            max_workers=min(config.n_workers, len(jobs)), mp_context=get_context("spawn"),
-            initializer=_limit_threads) as pool:
-        futures = {pool.submit(run_trial, config, p, t): (p, t) for p, t in jobs}
-        try:
-            for future in as_completed(futures):
-                key = futures[future]
-                results[key] = future.result()
-                bar.tick(f"{key[0]} #{key[1]}")
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)  # don't finish a failed experiment
-            raise
-    return [results[k] for k in jobs]
+    options = options or RunOptions(workers=config.workers)
+    plan = RunPlan.single(config)
+    records, _ = execute(plan, options, None, progress)
+    failed = [r for r in records.values() if "error" in r]
+    if failed:
+        raise TrialFailure(f"{failed[0]['planner']} trial {failed[0]['trial']} failed: "
+                           f"{failed[0]['error']}")
+    return [_from_record(records[j.key]) for j in plan.jobs()]
 
 
 # --- statistics --------------------------------------------------------------------------------
@@ -330,17 +290,28 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def _mean_ci95_or_none(values: Sequence[float]) -> dict[str, Any]:
+    return mean_ci95(values) if len(values) else {"mean": None, "ci95": [None, None]}
+
+
 def summarise(config: ExperimentConfig, results: Sequence[TrialResult],
-              wall_time_s: float) -> dict[str, Any]:
-    """The summary.json document (see the module docstring)."""
+              wall_time_s: float, workers: int | None = None, executor: str = "local",
+              failures: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
+    """The summary.json document (see the module docstring).
+
+    results: the successful runs. failures: {"planner", "trial", "attempts", "error"} of
+    the runs that failed after their retries. workers: concurrent runs (default
+    config.n_workers). executor: "local" or "ray".
+    """
     planners: dict[str, Any] = {}
     for name in config.planners:
         rs = [r for r in results if r.planner == name]
-        entry = {m: mean_ci95([r.metrics[m] for r in rs]) for m in METRICS}
-        entry["accumulated_reward"] = mean_ci95([r.accumulated[-1] for r in rs])
+        entry = {m: _mean_ci95_or_none([r.metrics[m] for r in rs]) for m in METRICS}
+        entry["accumulated_reward"] = _mean_ci95_or_none([r.accumulated[-1] for r in rs])
         pits = [r.both_pits for r in rs if r.both_pits is not None]
         entry["both_pits_share"] = float(np.mean(pits)) if pits else None
         entry["trials"] = len(rs)
+        entry["failed"] = sum(1 for f in failures if f["planner"] == name)
         planners[name] = entry
     doc: dict[str, Any] = {"planners": planners}
     if "bopomdp" in config.planners and "myopic" in config.planners:
@@ -351,30 +322,42 @@ def summarise(config: ExperimentConfig, results: Sequence[TrialResult],
     if terrain.name == "two_pits":
         doc["pits"] = {"centres": pit_centres(terrain).tolist(),
                        "radius_m": _pit_radius(config, terrain)}
+    doc["failures"] = [dict(f) for f in failures]
     doc["wall_time_s"] = wall_time_s
-    doc["workers"] = config.n_workers
+    doc["workers"] = workers if workers is not None else config.n_workers
+    doc["executor"] = executor
     doc["config"] = {"mission": asdict(config.mission), "planners": list(config.planners),
                      "trials": config.trials, "pit_radius": config.pit_radius}
     return _clean(doc)
 
 
 # --- outputs -----------------------------------------------------------------------------------
-def write_trials_csv(path: Path, results: Sequence[TrialResult]) -> None:
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(TRIAL_COLUMNS)
-        for r in results:
-            both = "" if r.both_pits is None else int(r.both_pits)
-            for step in range(len(r.rewards)):
-                x, y, heading = r.path[step + 1]
-                w.writerow([r.planner, r.trial, step + 1, repr(float(x)), repr(float(y)),
-                            repr(float(heading)), repr(float(r.rewards[step])),
-                            repr(float(r.accumulated[step])), repr(r.metrics["rmse"]),
-                            repr(r.metrics["wrmse"]), repr(r.metrics["mnll"]), both])
+def write_trials_csv(path: Path | IO[str], results: Sequence[TrialResult]) -> None:
+    """trials.csv (TRIAL_COLUMNS; metres, radians) into a file path or a text stream."""
+    if not isinstance(path, (str, Path)):
+        _write_trials(path, results)
+        return
+    with Path(path).open("w", newline="") as fh:
+        _write_trials(fh, results)
+
+
+def _write_trials(fh: IO[str], results: Sequence[TrialResult]) -> None:
+    w = csv.writer(fh)
+    w.writerow(TRIAL_COLUMNS)
+    for r in results:
+        both = "" if r.both_pits is None else int(r.both_pits)
+        for step in range(len(r.rewards)):
+            x, y, heading = r.path[step + 1]
+            w.writerow([r.planner, r.trial, step + 1, repr(float(x)), repr(float(y)),
+                        repr(float(heading)), repr(float(r.rewards[step])),
+                        repr(float(r.accumulated[step])), repr(r.metrics["rmse"]),
+                        repr(r.metrics["wrmse"]), repr(r.metrics["mnll"]), both])
 
 
 def _fmt(entry: dict[str, Any]) -> str:
     lo, hi = entry["ci95"]
+    if entry["mean"] is None:
+        return "—"
     if lo is None:
         return f"{entry['mean']:.3g}"
     return f"{entry['mean']:.3g} ± {(hi - lo) / 2:.2g}"
@@ -414,6 +397,8 @@ def plot_accumulated_reward(path: Path, config: ExperimentConfig,
     fig, ax = plt.subplots(figsize=(6, 4))
     for name in config.planners:
         acc = np.array([r.accumulated for r in results if r.planner == name])
+        if acc.size == 0:  # every trial of this planner failed
+            continue
         steps = np.arange(1, acc.shape[1] + 1)
         mean = acc.mean(axis=0)
         ax.plot(steps, mean, label=DISPLAY_NAMES.get(name, name))
@@ -444,21 +429,19 @@ def prepare_out_dir(out: str | Path) -> Path:
     return out
 
 
-def run_experiment(config: ExperimentConfig, out: str | Path,
-                   progress: bool = True) -> dict[str, Any]:
-    """Run all trials, write trials.csv, summary.json, table1.md, accumulated_reward.png
-    into `out`, and return the summary."""
-    build_terrain(config.mission)  # fail fast on a bad terrain, before spawning workers
-    out = prepare_out_dir(out)
-    t0 = time.perf_counter()
-    results = run_trials(config, progress)
-    wall = time.perf_counter() - t0
-    summary = summarise(config, results, wall)
-    write_trials_csv(out / "trials.csv", results)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (out / "table1.md").write_text(table1_markdown(summary))
-    plot_accumulated_reward(out / "accumulated_reward.png", config, results)
-    return summary
+def run_experiment(config: ExperimentConfig, out: str | Path, progress: bool = True,
+                   options: RunOptions | None = None, resume: bool = False) -> dict[str, Any]:
+    """Run all trials (or, with resume, those `out` has no result for) on the executor
+    `options` names (default: a local pool of config.workers), write trials.csv,
+    summary.json, table1.md, accumulated_reward.png into `out`, and return the summary.
+
+    `out` also gets config.json and results/trials.jsonl (flight.sweep); a fresh run
+    refuses a folder that already holds one.
+    """
+    from flight.sweep import RunPlan, run_plan
+
+    options = options or RunOptions(workers=config.workers)
+    return run_plan(RunPlan.single(config), out, options, progress, resume)
 
 
 def run_behaviour(mission: MissionConfig, out: str | Path, progress: bool = True
@@ -497,15 +480,22 @@ def run_behaviour(mission: MissionConfig, out: str | Path, progress: bool = True
 
 
 # --- command line ------------------------------------------------------------------------------
+# Flags that are a sweep file's grid axes: not allowed beside --sweep.
+GRID_FLAGS = {"terrain": "terrains", "kappa": "kappas", "depth": "depths",
+              "sigma": "sigmas", "planners": "planners"}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The `bopomdp experiment` flags (defaults: the paper's second experiment)."""
     parser.add_argument("--terrain", default=None,
                         help="terrain name or file (default two_pits; diagonal with "
                              "--figure behaviour)")
     parser.add_argument("--terrain-size", default=None, help="WIDTHxDEPTH in metres")
-    parser.add_argument("--planners", default=",".join(DEFAULT_PLANNERS),
-                        help="comma-separated planner names (default %(default)s)")
-    parser.add_argument("--trials", type=int, default=50, help="trials per planner")
+    parser.add_argument("--planners", default=None,
+                        help=f"comma-separated planner names (default "
+                             f"{','.join(DEFAULT_PLANNERS)})")
+    parser.add_argument("--trials", type=int, default=None, help="trials per planner "
+                        "(default 50)")
     parser.add_argument("--steps", type=int, default=None,
                         help="actions per trial (default 50; 35 with --figure behaviour)")
     parser.add_argument("--kappa", type=float, default=None, help="Eq. traj_val_belief kappa "
@@ -515,10 +505,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth", type=int, default=None, help="MCTS look-ahead (default 3)")
     parser.add_argument("--iterations", type=int, default=None,
                         help="MCTS iterations per decision (default 300)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=None, help="seed (default 0)")
     parser.add_argument("--workers", type=int, default=None,
-                        help="worker processes (default: every core)")
+                        help="concurrent runs (default: every core, or every CPU of the Ray "
+                             "cluster)")
+    parser.add_argument("--executor", choices=EXECUTORS, default="local",
+                        help="local: a process pool on this machine (default); ray: one Ray "
+                             "task per (planner, trial) (needs the 'cluster' extra)")
+    parser.add_argument("--address", default=None,
+                        help="Ray cluster: auto (the cluster of `ray start`) or "
+                             "ray://HOST:PORT (Ray client); default a private local Ray")
+    parser.add_argument("--retries", type=int, default=2,
+                        help="further attempts of a failing run before it is reported "
+                             "(default %(default)s)")
     parser.add_argument("--config", default=None, help="mission TOML (flags override it)")
+    parser.add_argument("--sweep", default=None,
+                        help="sweep TOML: a grid of terrains, kappas, depths, planners "
+                             "(flight/sweep.py), one sub-folder per cell and sweep.md")
+    parser.add_argument("--resume", default=None, metavar="DIR",
+                        help="continue the interrupted run in DIR (its config.json defines "
+                             "it; flags may not change it)")
     parser.add_argument("--figure", choices=("behaviour",), default=None,
                         help="draw Figure compTraj instead of running the comparison")
     parser.add_argument("--out", default=None, help="output folder (default runs/experiment-"
@@ -526,34 +532,128 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def configs_from_args(args: argparse.Namespace) -> ExperimentConfig:
-    """ExperimentConfig from parsed flags: flags > --config TOML > experiment defaults."""
-    base = dict(BEHAVIOUR_DEFAULTS if args.figure == "behaviour" else EXPERIMENT_DEFAULTS)
+def _given(args: argparse.Namespace, name: str) -> bool:
+    return getattr(args, name, None) is not None
+
+
+def configs_from_args(args: argparse.Namespace,
+                      base: ExperimentConfig | None = None) -> ExperimentConfig:
+    """ExperimentConfig from parsed flags: flags > --config TOML > `base` (a resumed run's
+    config) or the experiment defaults."""
+    if base is not None:
+        mission_doc = asdict(base.mission)
+    else:
+        mission_doc = dict(BEHAVIOUR_DEFAULTS if args.figure == "behaviour"
+                           else EXPERIMENT_DEFAULTS)
     if args.config is not None:
-        base.update(load_toml(args.config))
+        mission_doc.update(load_toml(args.config))
     source = args.config or "experiment"
-    mission = MissionConfig.from_dict(base, source=source, terrain=args.terrain,
+    mission = MissionConfig.from_dict(mission_doc, source=source, terrain=args.terrain,
                                       terrain_size=args.terrain_size, steps=args.steps,
                                       kappa=args.kappa, sigma=args.sigma, depth=args.depth,
                                       iterations=args.iterations, seed=args.seed)
-    planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
-    return ExperimentConfig(mission=mission, planners=planners, trials=args.trials,
-                            workers=args.workers)
+    if args.planners is not None:
+        planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
+    else:
+        planners = base.planners if base is not None else DEFAULT_PLANNERS
+    trials = (args.trials if args.trials is not None
+              else base.trials if base is not None else 50)
+    return ExperimentConfig(mission=mission, planners=planners, trials=trials,
+                            workers=args.workers,
+                            pit_radius=base.pit_radius if base is not None else None)
+
+
+def sweep_from_args(args: argparse.Namespace, base: Any = None) -> Any:
+    """SweepSpec from --sweep FILE (or `base`, a resumed sweep) with --trials, --steps,
+    --seed, --iterations, --terrain-size and --config (mission keys) over it."""
+    from flight.sweep import SweepError, SweepSpec
+
+    for flag, key in GRID_FLAGS.items():
+        if _given(args, flag):
+            raise SweepError(f"--{flag} conflicts with a sweep (the sweep file's {key!r} "
+                             f"sets it)")
+    if args.figure is not None:
+        raise SweepError("--figure cannot be combined with a sweep")
+    doc = base.to_dict() if args.sweep is None else None
+    if doc is None:
+        doc = load_toml(args.sweep)
+        SweepSpec.from_dict(doc, source=args.sweep)  # the file's own errors first
+    source = args.sweep or "sweep"
+    doc = dict(doc)
+    for key in ("trials", "steps", "seed"):
+        if _given(args, key):
+            doc[key] = getattr(args, key)
+    mission = dict(doc.get("mission", {}))
+    if args.config is not None:
+        mission.update(load_toml(args.config))
+    if _given(args, "iterations"):
+        mission["iterations"] = args.iterations
+    if _given(args, "terrain_size"):
+        mission["terrain_size"] = args.terrain_size
+    if mission:
+        doc["mission"] = mission
+    return SweepSpec.from_dict(doc, source=source)
+
+
+def options_from_args(args: argparse.Namespace) -> RunOptions:
+    """How to execute, from --executor, --address, --workers, --retries."""
+    return RunOptions(executor=args.executor, address=args.address, workers=args.workers,
+                      retries=args.retries)
+
+
+def plan_from_args(args: argparse.Namespace) -> tuple[Any, Path, bool]:
+    """(RunPlan, run folder, resume?) from the flags; with --resume, the recorded plan with
+    any defining flags applied (run_plan then refuses it if they changed it)."""
+    from flight.sweep import RunPlan, SweepError, read_plan
+
+    if args.resume is not None:
+        out = Path(args.resume)
+        if args.out is not None and Path(args.out).resolve() != out.resolve():
+            raise SweepError(f"--out {args.out} differs from --resume {args.resume}")
+        if args.figure is not None:
+            raise SweepError("--figure cannot be resumed")
+        recorded = read_plan(out)
+        if recorded.sweep is not None or args.sweep is not None:
+            if recorded.sweep is None:
+                raise SweepError(f"cannot resume {out}: it holds a single experiment, not "
+                                 f"the sweep {args.sweep}")
+            return RunPlan.of_sweep(sweep_from_args(args, recorded.sweep)), out, True
+        return RunPlan.single(configs_from_args(args, base=recorded.cells[0].config)), out, True
+    stamp = time.strftime('%Y%m%d-%H%M%S')
+    if args.sweep is not None:
+        out = Path(args.out or f"runs/sweep-{stamp}")
+        return RunPlan.of_sweep(sweep_from_args(args)), out, False
+    out = Path(args.out or f"runs/experiment-{stamp}")
+    return RunPlan.single(configs_from_args(args)), out, False
 
 
 def main(args: argparse.Namespace) -> int:
     """Run `bopomdp experiment` from parsed flags; returns the exit status."""
-    config = configs_from_args(args)
-    out = args.out or f"runs/experiment-{time.strftime('%Y%m%d-%H%M%S')}"
-    if args.figure == "behaviour":
+    from flight.sweep import run_plan
+
+    if args.figure == "behaviour" and args.resume is None and args.sweep is None:
+        config = configs_from_args(args)
+        out = args.out or f"runs/experiment-{time.strftime('%Y%m%d-%H%M%S')}"
         run_behaviour(config.mission, out, progress=not args.quiet)
         print(f"wrote {Path(out) / 'behaviour.png'}")
         return 0
-    summary = run_experiment(config, out, progress=not args.quiet)
-    for name, entry in summary["planners"].items():
-        print(f"{DISPLAY_NAMES.get(name, name):>16}: RMSE {_fmt(entry['rmse'])} m, "
-              f"WRMSE {_fmt(entry['wrmse'])} m, MNLL {_fmt(entry['mnll'])}, "
-              f"accumulated reward {_fmt(entry['accumulated_reward'])}")
-    print(f"wrote {out}/trials.csv, summary.json, table1.md, accumulated_reward.png "
-          f"in {summary['wall_time_s']:.1f} s")
+    plan, out, resume = plan_from_args(args)
+    options = options_from_args(args)
+    result = run_plan(plan, out, options, progress=not args.quiet, resume=resume)
+    if plan.sweep is not None:
+        print(f"wrote {len(plan.cells)} cells and {out}/sweep.md, sweep.csv, sweep.json in "
+              f"{result['wall_time_s']:.1f} s")
+        failures, listed = result["failures"], "sweep.json"
+    else:
+        for name, entry in result["planners"].items():
+            print(f"{DISPLAY_NAMES.get(name, name):>16}: RMSE {_fmt(entry['rmse'])} m, "
+                  f"WRMSE {_fmt(entry['wrmse'])} m, MNLL {_fmt(entry['mnll'])}, "
+                  f"accumulated reward {_fmt(entry['accumulated_reward'])}")
+        print(f"wrote {out}/trials.csv, summary.json, table1.md, accumulated_reward.png "
+              f"in {result['wall_time_s']:.1f} s")
+        failures, listed = result["failures"], "summary.json"
+    if failures:
+        print(f"experiment: {len(failures)} run(s) failed after their retries (listed in "
+              f"{listed}); resume with --resume {out} to try them again", file=sys.stderr)
+        return 1  # every other run finished and its files are written
     return 0

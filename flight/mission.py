@@ -40,6 +40,8 @@ from twin.models.terrain_gen import Terrain
 
 SIGMAS = ("std", "var")
 OBSERVATION_COLUMNS = ("step", "t", "x", "y", "z", "range_m", "valid")
+# With a defence (flight.defence): whether each reading reached the belief, and why not.
+SCREENED_COLUMNS = (*OBSERVATION_COLUMNS, "accepted", "reason")
 
 
 class ConfigError(ValueError):
@@ -271,22 +273,42 @@ class ObservationLog:
     """`observations.csv` in a run folder: one row per range sample, appended and flushed as
     samples arrive (columns OBSERVATION_COLUMNS; metres, seconds)."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, screened: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists() or self.path.stat().st_size == 0
+        # screened (issue 8): SCREENED_COLUMNS, the defence's verdict on each reading.
+        self.columns = SCREENED_COLUMNS if screened else OBSERVATION_COLUMNS
+        if not new:
+            with self.path.open(newline="") as fh:
+                header = tuple(next(csv.reader(fh), ()))
+            if header != self.columns:
+                raise MissionError(f"{self.path}: its columns {','.join(header)[:60]!r} are "
+                                   f"not this mission's {','.join(self.columns)!r}")
         self._fh = self.path.open("a", newline="")
         self._writer = csv.writer(self._fh)
         if new:
-            self._writer.writerow(OBSERVATION_COLUMNS)
+            self._writer.writerow(self.columns)
             self._fh.flush()
 
-    def write(self, step: int, samples: RangeSamples) -> None:
+    def write(self, step: int, samples: RangeSamples, screening=None) -> None:
+        """Append one action's rows (with screening: accepted and reason columns) in one
+        write, flushed and fsynced, so a crash leaves whole rows of every finished write."""
+        import io
+        import os
+
+        buf = io.StringIO()
+        writer = csv.writer(buf)
         for i in range(len(samples.z)):
-            self._writer.writerow([step, repr(float(samples.t[i])), repr(float(samples.xy[i, 0])),
-                                   repr(float(samples.xy[i, 1])), repr(float(samples.z[i])),
-                                   repr(float(samples.range_m[i])), int(bool(samples.valid[i]))])
+            row = [step, repr(float(samples.t[i])), repr(float(samples.xy[i, 0])),
+                   repr(float(samples.xy[i, 1])), repr(float(samples.z[i])),
+                   repr(float(samples.range_m[i])), int(bool(samples.valid[i]))]
+            if self.columns is SCREENED_COLUMNS:
+                row += [int(bool(screening.accepted[i])), screening.reason[i]]
+            writer.writerow(row)
+        self._fh.write(buf.getvalue())
         self._fh.flush()
+        os.fsync(self._fh.fileno())
 
     def close(self) -> None:
         self._fh.close()
@@ -341,6 +363,13 @@ class MissionResult:
     samples_z: np.ndarray
     metrics: dict[str, float]
     belief: GaussianProcess = field(repr=False)
+    # Issue 8 (flight.defence): "completed", or "failed_safe" when the pose stayed unusable
+    # past the defence's max_hold (the caller lands); readings rejected by reason.
+    status: str = "completed"
+    rejected: dict[str, int] = field(default_factory=dict)
+    # Issue 6 (flight.failsafe): why a failsafe stopped the mission (status "time_limit",
+    # "link_lost", "low_altitude", "geofence_breach"), one line; "" otherwise.
+    reason: str = ""
 
 
 def evaluate(belief: GaussianProcess, terrain: Terrain, config: MissionConfig) -> dict[str, float]:
@@ -360,29 +389,79 @@ def evaluate(belief: GaussianProcess, terrain: Terrain, config: MissionConfig) -
 
 def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrain,
                 rng: np.random.Generator, out_dir: str | Path | None = None,
-                on_step: Callable[[StepRecord], None] | None = None) -> MissionResult:
+                on_step: Callable[[StepRecord], None] | None = None,
+                defence=None, resume=None, guard=None) -> MissionResult:
     """Fly `config.steps` actions with `planner` on `link` and return a MissionResult.
 
     rng draws the start pose when config.start is None (and nothing else); the planner and
     the link hold their own Generators. `terrain` gives the area's bounds to the action set
     and the ground truth to the final metrics only. With `out_dir`, observations.csv is
     appended there as samples arrive. The link is left hovering (hold), not landed.
+
+    Issue 8: with `defence` (a flight.defence.DefenceConfig) readings are screened and
+    rejected ones logged but kept out of the belief, and the mission holds while the pose is
+    unusable (status "failed_safe" when it stays so; the caller lands). With `out_dir`,
+    steps.csv logs every finished step (flight.resume). `resume` (a
+    flight.resume.ResumeState) continues a run: its accepted observations rebuild the
+    belief, the vehicle starts at its last end pose, the steps go on from its count.
+
+    Issue 6: with `guard` (a flight.failsafe.MissionGuard) the mission stops planning once
+    it says so (time limit: hold, status "time_limit"). A FailsafeError from the link (link
+    lost, too low, geofence) stops the mission too: hold, status = its `status`, reason =
+    its message; the caller lands.
     """
     check_altitude(config, terrain)
     actions = make_action_set(config, terrain)
-    if config.start is not None:
+    if resume is not None:
+        start = resume.start
+    elif config.start is not None:
         start = Pose(*config.start)
     else:
         start = draw_start_pose(terrain, config.margin, rng)
     belief = make_belief(config)
-    log = ObservationLog(Path(out_dir) / "observations.csv") if out_dir is not None else None
+    log = (ObservationLog(Path(out_dir) / "observations.csv", screened=defence is not None)
+           if out_dir is not None else None)
     path = [(start.x, start.y, start.heading)]
     rewards: list[float] = []
     times: list[float] = []
     total = 0.0
+    # --- issue 8: resume, step log, defence state ----------------------------------------------
+    from flight.defence import screen, wait_for_pose
+    from flight.resume import StepLog
+
+    first, fly_from = 1, start
+    if resume is not None:
+        if len(resume.z):
+            belief.add(resume.xy, resume.z)
+        path = [tuple(map(float, row)) for row in resume.path]
+        rewards, times = [float(r) for r in resume.rewards], list(resume.planning_time_s)
+        total = float(np.sum(rewards))
+        first, fly_from = resume.step + 1, resume.pose
+        if resume.rng_state is not None and hasattr(planner, "rng"):
+            try:
+                planner.rng.bit_generator.state = resume.rng_state
+            except (TypeError, KeyError, ValueError) as exc:
+                raise MissionError(f"cannot restore the planner's random state: {exc}") \
+                    from None
+    steps_log = StepLog(Path(out_dir) / "steps.csv") if out_dir is not None else None
+    status, rejected, last_range = "completed", {}, math.nan
+    # --- issue 6: failsafes (flight.failsafe) ---------------------------------------------
+    from flight.failsafe import FailsafeError
+
+    reason, t_mission = "", time.monotonic()
+    # -------------------------------------------------------------------------------------------
     try:
-        link.start(start, config.altitude)
-        for step in range(1, config.steps + 1):
+        link.start(fly_from, config.altitude)
+        if steps_log is not None and resume is None:
+            steps_log.write(0, start)
+        for step in range(first, config.steps + 1):
+            if guard is not None and guard.should_stop(step, time.monotonic() - t_mission):
+                status, reason = guard.status, guard.stop_reason  # issue 6: hold, land
+                link.hold()
+                break
+            if defence is not None and not wait_for_pose(link, defence)[0]:
+                status = "failed_safe"  # the estimate never became usable: land, not fly
+                break
             pose = link.pose()
             t0 = time.perf_counter()
             decision = planner.decide(belief, pose, actions)
@@ -390,9 +469,18 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
             dt = time.perf_counter() - t0
             reward = action_reward(belief, action, config)
             samples = link.fly(action)
+            screening = None
+            if defence is not None:
+                screening = screen(belief, samples, defence, config.gp_noise_var, last_range)
+                last_range = screening.last_range
+                for key, count in screening.counts().items():
+                    rejected[key] = rejected.get(key, 0) + count
             if log is not None:
-                log.write(step, samples)
-            xy, z = samples.good
+                log.write(step, samples, screening)
+            if screening is not None:
+                xy, z = samples.xy[screening.accepted], samples.z[screening.accepted]
+            else:
+                xy, z = samples.good
             if len(z):
                 belief.add(xy, z)
             total += reward
@@ -400,9 +488,18 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
             times.append(dt)
             end = link.pose()
             path.append((end.x, end.y, end.heading))
+            if steps_log is not None:
+                index = next((i for i, c in enumerate(decision.candidates) if c is action), -1)
+                rng_state = getattr(getattr(planner, "rng", None), "bit_generator", None)
+                steps_log.write(step, end, reward, total, dt, index, action.end,
+                                rng_state.state if rng_state is not None else None)
             if on_step is not None:
                 on_step(StepRecord(step, pose, action, reward, total, dt, samples, decision,
                                    belief))
+    except FailsafeError as exc:  # issue 6: the link refused or lost the vehicle: stop
+        status, reason = exc.status, " ".join(str(exc).split())
+        with contextlib.suppress(Exception):
+            link.hold()
     except BaseException:
         # Failsafe: never leave a vehicle flying a stale spline; the original error wins.
         with contextlib.suppress(Exception):
@@ -411,7 +508,10 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
     finally:
         if log is not None:
             log.close()
-    link.hold()
+        if steps_log is not None:
+            steps_log.close()
+    if status == "completed":
+        link.hold()
     n = belief.n
     sx = np.asarray(belief.X, dtype=float).reshape(n, 2) if n else np.zeros((0, 2))
     sz = np.asarray(belief.y, dtype=float).reshape(n) if n else np.zeros(0)
@@ -419,7 +519,7 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
     return MissionResult(start=start, path=np.asarray(path), rewards=rewards_a,
                          accumulated=np.cumsum(rewards_a), planning_time_s=np.asarray(times),
                          samples_xy=sx, samples_z=sz, metrics=evaluate(belief, terrain, config),
-                         belief=belief)
+                         belief=belief, status=status, rejected=rejected, reason=reason)
 
 
 def mission_streams(seed: int, trial: int, planner_index: int

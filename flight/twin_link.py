@@ -157,6 +157,8 @@ class TwinLink:
         self.started = False
         self.landed = False
         self.wall_time = 0.0
+        # Fault injection (issue 8): a twin.faults.FaultInjector, or None for a healthy twin.
+        self.faults = None
 
     def _check_altitude(self, altitude: float) -> None:
         top = float(np.max(self.terrain.heights))
@@ -206,7 +208,9 @@ class TwinLink:
         tracking_error_m (= tracking_rms, the viewer's name), ray_origins (m, (n, 3), the
         estimated sensor position of each reading, where the rays are drawn from), trace
         (the viewer's dict at trace_rate: t (k,), est_pos, true_pos (k, 3), est_quat,
-        true_quat (k, 4) w-first)."""
+        true_quat (k, 4) w-first), position_cov (m^2, (n, 3, 3), the filter's position
+        covariance at each reading), position_std (m, (n,), the square root of its largest
+        eigenvalue)."""
         self._require_flying()
         c = self.config
         speed = self.action_speed(action)
@@ -284,7 +288,37 @@ class TwinLink:
         """Nothing to release: the twin holds no sockets, processes or files."""
         self.started = False
 
+    # --- for the twin as a MAVLink vehicle (issue 6, flight/sitl.py) ---------------------------
+    def place(self, position: np.ndarray, yaw: float) -> None:
+        """Put the vehicle at rest at `position` (world m, (3,)) facing `yaw` (rad), the
+        estimator started from one PTAM fix, as start() does but with no altitude check and
+        no settling (the MAVLink vehicle starts on the ground)."""
+        position = np.asarray(position, dtype=float)
+        self.sim.reset(position, yaw)
+        self.controller.reset()
+        self.ptam.reset(0.0)
+        self.ptam.capture(0.0, position)
+        self.estimator.initialise(0.0, self.ptam.deliver(np.inf)[0].position)
+        self._q_est = self.attitude.read(self.sim.data.qpos[3:7], 0.0)
+        self._r_est = quat_to_matrix(self._q_est)
+        self.started, self.landed = True, False
+
+    def step_toward(self, ref: Reference, k: int = 0) -> None:
+        """One control period toward reference row k (sense, estimate, control, physics)."""
+        self._tick(ref, k)
+
+    def step_idle(self) -> None:
+        """One control period with the motors off (on the ground, disarmed)."""
+        self._sense()
+        self.controller.reset()
+        self.sim.step(np.zeros(self.model.nu), self.nstep)
+
     # --- state for tests, metrics and visualisation --------------------------------------------
+    def position_covariance(self) -> np.ndarray:
+        """The Kalman filter's position covariance now, world m^2, (3, 3): the mission
+        holds while it is too large to fly on (flight.defence)."""
+        return self.estimator.P[:3, :3].copy()
+
     def true_state(self) -> TrueState:
         """Ground truth of the vehicle (never used by the mission)."""
         return self.sim.true_state()
@@ -321,6 +355,8 @@ class TwinLink:
         sim, est = self.sim, self.estimator
         data = sim.data
         t = sim.time
+        if self.faults is not None:  # fault injection: gust wind, weak motor
+            self.faults.update(sim, t)
         # IMU from the last physics step (mj_step computes sensors before integrating: 2 ms
         # old, like a real IMU's latency), attitude estimate of the current attitude.
         accel, gyro = self.imu.read(*sim.imu())
@@ -334,6 +370,10 @@ class TwinLink:
         self._r_est = quat_to_matrix(q_est)
         self.ptam.capture(t, data.qpos[:3])
         for m in self.ptam.deliver(t):
+            if self.faults is not None:  # fault injection: lost or jumped PTAM frames
+                m = self.faults.filter_pose(m)
+                if m is None:
+                    continue
             est.correct(m)
 
     def _act(self, ref: Reference, k: int) -> None:
@@ -365,6 +405,7 @@ class TwinLink:
         dists = np.full((n_s, len(self.rays)), -1.0)
         t_s = np.zeros(n_s)
         p_est = np.zeros((n_s, 3))
+        p_cov = np.zeros((n_s, 3, 3))
         r_est = np.zeros((n_s, 3, 3))
         p_true = np.zeros((n_s, 3))
         site_true = np.zeros((n_s, 3))
@@ -405,9 +446,12 @@ class TwinLink:
                 # The estimate at the reading's time: the filter's state at this tick moved on
                 # by its velocity (at most one tick, 20 ms), as a real system stamps a reading.
                 p_est[i] = est.x[:3] + est.x[3:] * (sim.time - est.t)
+                p_cov[i] = est.P[:3, :3]
                 r_est[i] = self._r_est
             sim.step(ctrl, self.nstep - done)
         reading = apply_sensor_model(dists, self.config.rangefinder, self.range_rng)
+        if self.faults is not None:  # fault injection: dropouts, spikes, a stuck sensor
+            reading = self.faults.apply_range(t_s, reading, self.config.rangefinder)
         rng_m = reading.range_m
         # Ground point = p_est + R_est (site offset + range * sensor axis), body frame.
         local = self._site_body[None, :] + np.nan_to_num(rng_m)[:, None] * self._axis_body
@@ -431,6 +475,8 @@ class TwinLink:
             "estimated_position": p_est,
             "estimate_error_end": float(np.linalg.norm(est.x[:3] - data.qpos[:3])),
             "ray_origins": ray_origins,
+            "position_cov": p_cov,
+            "position_std": np.sqrt(np.linalg.eigvalsh(p_cov)[:, -1]),
             "trace": {key: np.array(v) for key, v in trace.items()},
         }
         return RangeSamples(xy=xy, z=z, valid=reading.valid, t=t_s, range_m=rng_m, info=info)
@@ -455,9 +501,11 @@ def make_twin_link(terrain: Terrain, altitude: float, rng: np.random.Generator,
     estimator, wind, gains, feedback, ...); `sensor` = "laser" | "ir" (rangefinder preset);
     or the flat shortcuts wind=(vx, vy, vz) m/s (or one number: blowing towards +x),
     gust_sigma, gust_tau, drag_area, range_sigma, cone_deg, dropout, min_range, max_range,
-    ptam_sigma, ptam_delay, ptam_rate, ptam_drift. Unknown names raise TypeError.
+    ptam_sigma, ptam_delay, ptam_rate, ptam_drift; faults = a sequence of
+    twin.faults.FaultSpec to inject. Unknown names raise TypeError.
     """
     options = dict(options)
+    faults = options.pop("faults", None) or ()
     wind = options.get("wind")
     if isinstance(wind, int | float) and not isinstance(wind, bool):
         # A bare number: a steady wind of that speed blowing towards +x (east), m/s.
@@ -483,4 +531,10 @@ def make_twin_link(terrain: Terrain, altitude: float, rng: np.random.Generator,
         nested.setdefault(group, {})[name] = value
     for group, values in nested.items():
         config = replace(config, **{group: replace(getattr(config, group), **values)})
-    return TwinLink(terrain, altitude, rng, config)
+    link = TwinLink(terrain, altitude, rng, config)
+    if faults:
+        # An extra child stream (after TwinLink's five), so a healthy flight is unchanged.
+        from twin.faults import FaultInjector
+
+        link.faults = FaultInjector(tuple(faults), rng.spawn(1)[0])
+    return link

@@ -1,0 +1,140 @@
+"""The mission's defences: screening rules, the pose hold, and defended twin missions under
+every fault (no rejected reading reaches the belief, nothing is lost, no crash)."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from flight.campaign import run_one
+from flight.defence import DefenceConfig, screen, wait_for_pose
+from flight.link import RangeSamples
+from flight.mission import SCREENED_COLUMNS
+from planner.gp import GaussianProcess
+from planner.kernels import RBF
+from twin.faults import FAULTS, parse_fault
+
+NOISE_VAR = 0.05**2
+
+
+def _belief(rng: np.random.Generator) -> GaussianProcess:
+    """A GP confident around the origin (a flat 1 m terrain, 200 points in [-1, 1]^2)."""
+    gp = GaussianProcess(RBF(variance=1.0, lengthscale=1.0), noise_var=NOISE_VAR)
+    xy = rng.uniform(-1, 1, size=(200, 2))
+    gp.add(xy, 1.0 + 0.05 * rng.standard_normal(200))
+    return gp
+
+
+def _samples(xy, z, range_m=None, std=None) -> RangeSamples:
+    n = len(z)
+    info = {} if std is None else {"position_std": np.asarray(std, dtype=float)}
+    r = np.arange(n, dtype=float) + 2.0 if range_m is None else np.asarray(range_m, float)
+    return RangeSamples(xy=np.asarray(xy, float), z=np.asarray(z, float),
+                        valid=np.isfinite(z), t=np.arange(n, dtype=float), range_m=r,
+                        info=info)
+
+
+def test_gate_rejects_outliers_only_where_the_belief_is_confident():
+    gp = _belief(np.random.default_rng(0))
+    # Two readings near the origin (confident): 1.05 m agrees, 2.0 m is ~19 sigma off;
+    # one 2.0 m reading far away (x = 8 m: posterior std ~ prior 1 m) is not gated.
+    s = _samples([[0.1, 0.0], [0.0, 0.1], [8.0, 0.0]], [1.05, 2.0, 2.0])
+    out = screen(gp, s, DefenceConfig(), NOISE_VAR)
+    assert list(out.reason) == ["", "gate", ""]
+    assert list(out.accepted) == [True, False, True]
+    assert out.counts()["gate"] == 1
+
+
+def test_pose_stuck_and_invalid_reasons():
+    gp = _belief(np.random.default_rng(1))
+    s = _samples([[0.0, 0.0]] * 4, [1.0, 1.0, np.nan, 1.0], range_m=[2.0, 2.0, np.nan, 2.5],
+                 std=[0.01, 0.01, 0.01, 0.5])
+    out = screen(gp, s, DefenceConfig(), NOISE_VAR, last_range=1.7)
+    # Reading 2 repeats reading 1's range exactly; 3 is the sensor's own invalid; 4 came
+    # from a 0.5 m-std pose.
+    assert list(out.reason) == ["", "stuck", "invalid", "pose"]
+    assert out.last_range == 2.5
+    # The previous action's last range carries over.
+    out2 = screen(gp, _samples([[0.0, 0.0]], [1.0], range_m=[1.7]), DefenceConfig(),
+                  NOISE_VAR, last_range=1.7)
+    assert list(out2.reason) == ["stuck"]
+
+
+class _CoastingLink:
+    """A link whose position std is `std` until `good_after` seconds of hold."""
+
+    def __init__(self, std: float, good_after: float) -> None:
+        self.std, self.good_after, self.held = std, good_after, 0.0
+
+    def position_covariance(self):
+        s = 0.01 if self.held >= self.good_after else self.std
+        return np.eye(3) * s * s
+
+    def hold(self, duration=None):
+        self.held += duration
+
+
+def test_wait_for_pose_holds_until_usable_and_gives_up_after_max_hold():
+    cfg = DefenceConfig(hold_step=0.5, max_hold=3.0)
+    link = _CoastingLink(0.5, good_after=1.2)
+    assert wait_for_pose(link, cfg) == (True, 1.5)  # three 0.5 s slices
+    never = _CoastingLink(0.5, good_after=math.inf)
+    assert wait_for_pose(never, cfg) == (False, 3.0)
+    assert wait_for_pose(object(), cfg) == (True, 0.0)  # no covariance: kinematic link
+
+
+@pytest.mark.parametrize("fault", [*(f"{n}:start=3,duration=4,strength={FAULTS[n].hi:g}"
+                                     for n in FAULTS), "pose-loss:start=3,duration=30"])
+def test_defended_mission_survives_each_fault(fault, tmp_path):
+    out = run_one(parse_fault(fault), seed=0, steps=5, iterations=10, depth=2,
+                  clearance=0.15, work_dir=str(tmp_path))
+    assert out.status in ("completed", "failed_safe")  # never "crashed"
+    assert out.min_clearance > 0.15                    # the true vehicle kept clear
+    assert out.produced > 0 and out.lost == 0          # every reading is in the log
+    if "duration=30" in fault:
+        assert out.status == "failed_safe"  # 30 s without tracking > max_hold: it lands
+    (run,) = tmp_path.glob("run-*")
+    with (run / "observations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == SCREENED_COLUMNS
+    rejected = [r for r in rows if r["accepted"] == "0"]
+    assert all(r["reason"] in ("invalid", "pose", "stuck", "gate") for r in rejected)
+    assert all(r["reason"] == "" for r in rows if r["accepted"] == "1")
+    if fault.startswith(("range-stuck", "range-spikes", "pose-jump", "range-dropout",
+                         "pose-loss")):
+        assert rejected, "the fault produced no rejected reading"
+
+
+def test_no_rejected_reading_reaches_the_belief(tmp_path):
+    """Fly a defended mission directly and compare the belief with the log."""
+    from flight.mission import (
+        MissionConfig,
+        build_planner,
+        mission_streams,
+        planner_index,
+        run_mission,
+        terrain_stream,
+    )
+    from flight.twin_link import make_twin_link
+    from twin.models.terrain_gen import make_terrain
+
+    config = MissionConfig(steps=5, iterations=10, depth=2, seed=3)
+    terrain = make_terrain(config.terrain, terrain_stream(3))
+    start_rng, planner_rng, sensor_rng = mission_streams(3, 0, planner_index(config.planner))
+    link = make_twin_link(terrain, config.altitude, sensor_rng,
+                          faults=[parse_fault("range-spikes:3,6,1"),
+                                  parse_fault("range-stuck:8,2,1")])
+    result = run_mission(config, link, build_planner(config, planner_rng), terrain, start_rng,
+                         out_dir=tmp_path, defence=DefenceConfig())
+    with (tmp_path / "observations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    acc = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in rows
+                    if r["accepted"] == "1"])
+    # The belief holds exactly the accepted rows, in order (repr() round-trips floats).
+    np.testing.assert_array_equal(result.samples_xy, acc[:, :2])
+    np.testing.assert_array_equal(result.samples_z, acc[:, 2])
+    assert sum(result.rejected[k] for k in ("gate", "stuck")) > 0
+    assert len(rows) == 5 * config.samples

@@ -1,0 +1,129 @@
+"""Fault injection in the twin: parsing, and each fault's effect on the sensor or the motion
+(against the healthy twin of the same seed: the fault stream is an extra child stream, so
+the two flights share every other random draw)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flight.twin_link import make_twin_link
+from planner.actions import ActionSet, Pose
+from twin.faults import FAULTS, FaultError, FaultSpec, parse_fault
+from twin.models.terrain_gen import make_terrain
+
+ALT = 3.0
+
+
+@pytest.fixture(scope="module")
+def hills():
+    return make_terrain("hills", np.random.default_rng(0))
+
+
+def _fly(terrain, faults=(), n=3, seed=1):
+    """Start at the origin, fly n straight-ish actions; (link, [RangeSamples])."""
+    link = make_twin_link(terrain, ALT, np.random.default_rng(seed),
+                          faults=[parse_fault(f) for f in faults])
+    link.start(Pose(0.0, 0.0, 0.0), ALT)
+    actions = ActionSet()
+    return link, [link.fly(actions.actions(link.pose())[2]) for _ in range(n)]
+
+
+@pytest.fixture(scope="module")
+def healthy(hills):
+    return _fly(hills)
+
+
+# --- parsing -----------------------------------------------------------------------------------
+def test_parse_keyword_and_positional_forms_agree():
+    a = parse_fault("range-spikes:start=5,duration=3,strength=0.5")
+    b = parse_fault("range-spikes:5,3,0.5")
+    assert a == b == FaultSpec("range-spikes", 5.0, 3.0, 0.5)
+    assert parse_fault("wind-gust") == FaultSpec("wind-gust", strength=FAULTS["wind-gust"].default)
+    assert parse_fault("motor-weak:strength=0.3").start == 4.0  # defaults for the rest
+    assert parse_fault(str(a)) == a  # str() round-trips (run.json stores faults as text)
+
+
+@pytest.mark.parametrize("text", ["gremlins", "pose-loss:start=x", "pose-loss:1,2,3,4",
+                                  "pose-loss:speed=2", "pose-loss:duration=0",
+                                  "range-dropout:strength=1.5", "motor-weak:0,1,0.5",
+                                  "wind-gust:start=-1", "pose-jump:nan", "",
+                                  "pose-loss:start=1,start=2"])
+def test_bad_fault_specs_are_one_line_errors(text):
+    with pytest.raises(FaultError) as info:
+        parse_fault(text)
+    assert "\n" not in str(info.value)
+
+
+# --- each fault happens in the twin ----------------------------------------------------------
+def test_range_dropout_loses_readings(hills, healthy):
+    link, faulty = _fly(hills, ["range-dropout:0,100,1"])
+    assert sum(s.valid.sum() for s in healthy[1]) >= 20  # ~1% dropouts when healthy
+    assert sum(s.valid.sum() for s in faulty) == 0       # strength 1: every reading lost
+    assert link.faults.counts["range-dropout"] > 0
+
+
+def test_range_spikes_move_readings_by_half_to_two_metres(hills, healthy):
+    _, faulty = _fly(hills, ["range-spikes:0,100,1"])
+    diff = np.concatenate([f.range_m - h.range_m for f, h in zip(faulty, healthy[1],
+                                                                  strict=True)])
+    diff = diff[np.isfinite(diff)]
+    assert len(diff) >= 20
+    # Same physics and noise as the healthy flight, so the difference is the spike itself,
+    # in SPIKE_RANGE_M (1e-9: float rounding of r + s - r).
+    assert np.all((np.abs(diff) >= 0.5 - 1e-9) & (np.abs(diff) <= 2.0 + 1e-9))
+
+
+def test_range_stuck_repeats_the_last_reading(hills):
+    _, faulty = _fly(hills, ["range-stuck:0,100,1"])
+    r = np.concatenate([s.range_m for s in faulty])
+    assert np.all(np.isfinite(r)) and len(np.unique(r)) == 1
+
+
+def test_pose_loss_makes_the_filter_coast_and_its_covariance_grow(hills, healthy):
+    link, faulty = _fly(hills, ["pose-loss:0,100,1"])
+    std_h = np.concatenate([s.info["position_std"] for s in healthy[1]])
+    std_f = np.concatenate([s.info["position_std"] for s in faulty])
+    assert std_h.max() < 0.03  # tracking: about the PTAM accuracy filtered (~1.5 cm)
+    assert np.all(np.diff(std_f) > 0) and std_f[-1] > 0.3  # coasting: grows without bound
+    assert link.faults.counts["pose-loss"] > 0
+    cov = link.position_covariance()
+    assert cov.shape == (3, 3) and np.sqrt(np.linalg.eigvalsh(cov)[-1]) > 0.3
+
+
+def test_pose_jump_shifts_the_estimate(hills, healthy):
+    _, faulty = _fly(hills, ["pose-jump:0,100,1"])
+    # A 1 m relocalisation jump: the filter follows PTAM, so the estimate is ~1 m off the
+    # truth (healthy: < 0.1 m; 0.8 leaves room for PTAM noise and drift).
+    assert max(s.info["estimate_error_end"] for s in healthy[1]) < 0.1
+    assert min(s.info["estimate_error_end"] for s in faulty) > 0.8
+
+
+def test_wind_gust_pushes_the_true_vehicle(hills, healthy):
+    link, faulty = _fly(hills, ["wind-gust:0,100,3"])
+    assert np.linalg.norm(link.sim.wind_velocity()) == pytest.approx(3.0)
+    moved = max(np.abs(f.info["true_position"] - h.info["true_position"]).max()
+                for f, h in zip(faulty, healthy[1], strict=True))
+    # A 3 m/s gust on a Crazyflie-class frame (C_d A = 0.004 m^2) pushes it ~3.5 cm before
+    # the controller catches up; 1 cm is far above the 0 of an unchanged flight.
+    assert moved > 0.01
+
+
+def test_motor_weak_cuts_one_motor_and_then_recovers(hills, healthy):
+    link = make_twin_link(hills, ALT, np.random.default_rng(1),
+                          faults=[parse_fault("motor-weak:0,4,0.25")])
+    link.start(Pose(0.0, 0.0, 0.0), ALT)  # 2 s settle: inside the window
+    np.testing.assert_array_equal(link.sim.motor_efficiency, [0.75, 1.0, 1.0, 1.0])
+    s = link.fly(ActionSet().actions(link.pose())[2])
+    # The weak motor disturbs the attitude: tracking is worse than healthy (0.079 m vs
+    # 0.121 m measured; 0.01 m margin).
+    assert s.info["tracking_max"] > healthy[1][0].info["tracking_max"] + 0.01
+    link.hold(2.0)  # past t = 4 s
+    np.testing.assert_array_equal(link.sim.motor_efficiency, np.ones(4))
+
+
+def test_no_fault_leaves_the_flight_bit_for_bit(hills, healthy):
+    link, again = _fly(hills)
+    assert link.faults is None
+    for a, b in zip(again, healthy[1], strict=True):
+        np.testing.assert_array_equal(a.range_m, b.range_m)

@@ -1,0 +1,75 @@
+"""`bopomdp sitl` in a subprocess flown by `bopomdp fly --link mavlink://` over real UDP."""
+
+from __future__ import annotations
+
+import csv
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from flight.cli import main
+from flight.mission import terrain_stream
+from twin.models.terrain_gen import make_terrain
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_fly_the_sitl_twin_over_udp(tmp_path):
+    port = _free_udp_port()
+    stats = tmp_path / "stats.json"
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", "sitl", "--port", str(port),
+                             "--speed", "5", "--start", "0,0", "--stats", str(stats)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        (tmp_path / "m.toml").write_text("iterations = 30\nstart = [0.0, 0.0, 0.0]\n")
+        out = tmp_path / "run"
+        rc = main(["fly", "--link", f"mavlink://127.0.0.1:{port}", "--steps", "3", "--config",
+                   str(tmp_path / "m.toml"), "--rerun", "off", "--out", str(out), "--quiet",
+                   "--link-timeout", "5"])
+        assert rc == 0
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    terrain = make_terrain("hills", terrain_stream(0))
+    rows = list(csv.DictReader((out / "observations.csv").open()))
+    assert len(rows) == 3 * 8  # one reading per sample point
+    ok = [r for r in rows if r["valid"] == "1"]
+    assert len(ok) >= 20  # 1 % dropouts in the sensor model
+    xy = np.array([[float(r["x"]), float(r["y"])] for r in ok])
+    err = np.array([float(r["z"]) for r in ok]) - terrain.height(xy)
+    # Tolerances: 2 cm sensor noise, 0.5 cm cm-rounding, ~2 cm estimator error, and the 3
+    # degree cone reporting its nearest hit (up to ~8 cm shorter on the hills' slopes at 3 m,
+    # so ground reads high: measured mean +4.5 cm, max 11 cm).
+    assert np.max(np.abs(err)) < 0.2
+    assert abs(np.mean(err)) < 0.08
+    s = json.loads(stats.read_text())
+    assert s["setpoints"] > 30
+    assert s["max_gap_s"] < 0.1  # PX4 drops offboard after 1 s; our target 100 ms
+
+
+def test_no_heartbeat_is_a_one_line_error(tmp_path, capsys):
+    port = _free_udp_port()  # nobody listens there
+    t0 = time.monotonic()
+    rc = main(["fly", "--link", f"mavlink://127.0.0.1:{port}", "--steps", "1", "--rerun",
+               "off", "--out", str(tmp_path / "r"), "--link-timeout", "1"])
+    wall = time.monotonic() - t0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("bopomdp: error: no heartbeat")
+    assert wall < 8  # 1 s timeout + worker start-up (spawn) + terrain build
+
+
+def test_unreachable_tcp_is_a_one_line_error(tmp_path, capsys):
+    port = _free_udp_port()
+    rc = main(["fly", "--link", f"tcp:127.0.0.1:{port}", "--steps", "1", "--rerun", "off",
+               "--out", str(tmp_path / "r"), "--link-timeout", "1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("bopomdp: error:")

@@ -1,0 +1,242 @@
+"""Crash-safe experiments: a SIGKILLed run resumes to the files of an uninterrupted one;
+failing runs are retried, then reported; sweeps expand into cells; bad input is one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from flight.cli import main
+from flight.executors import FAIL_ENV
+from flight.sweep import RESULTS_FILE, ResultsLog, SweepSpec
+
+RUN_DEPENDENT = ("wall_time_s", "workers", "executor")
+FILES = ("trials.csv", "table1.md", "accumulated_reward.png")
+
+
+def _summary(folder: Path) -> dict:
+    doc = json.loads((folder / "summary.json").read_text())
+    for key in RUN_DEPENDENT:
+        doc.pop(key)
+    return doc
+
+
+def _same_files(a: Path, b: Path) -> None:
+    for name in FILES:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert _summary(a) == _summary(b)
+
+
+def _records(folder: Path) -> list[dict]:
+    return [json.loads(x) for x in (folder / RESULTS_FILE).read_text().splitlines()]
+
+
+# --- SIGKILL and resume ------------------------------------------------------------------------
+# 3 planners x 6 trials of 6 steps, 30 MCTS iterations: ~0.05-0.3 s a run on one worker, so
+# the driver is killed with most runs still to do.
+KILL_ARGS = ["experiment", "--planners", "random,myopic,bopomdp", "--trials", "6", "--steps",
+             "6", "--iterations", "30", "--seed", "3"]
+KILL_TOTAL = 3 * 6
+
+
+def test_sigkilled_driver_resumes_to_the_uninterrupted_files(tmp_path):
+    killed = tmp_path / "killed"
+    # A new session, so the orphaned pool workers can be reaped by process group below.
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *KILL_ARGS, "--workers", "1",
+                             "--quiet", "--out", str(killed)], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    log = killed / RESULTS_FILE
+    deadline = time.monotonic() + 120  # generous: other test suites may share the 2 cores
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if log.exists() and log.read_text().count("\n") >= 3:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.stderr.read().decode()  # still running: kill it
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        try:  # the pool workers the killed driver left behind
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL
+    done_before = len(_records(killed))
+    assert 3 <= done_before < KILL_TOTAL
+    assert not (killed / "summary.json").exists()
+
+    assert main(["experiment", "--resume", str(killed), "--workers", "2", "--quiet"]) == 0
+    records = _records(killed)
+    assert len(records) == KILL_TOTAL  # the finished runs were not run again
+    assert len({(r["planner"], r["trial"]) for r in records}) == KILL_TOTAL
+
+    reference = tmp_path / "reference"
+    assert main([*KILL_ARGS, "--workers", "2", "--quiet", "--out", str(reference)]) == 0
+    _same_files(killed, reference)
+
+
+def test_a_torn_last_line_is_dropped_on_resume(tmp_path):
+    path = tmp_path / "trials.jsonl"
+    good = {"cell": "", "planner": "random", "trial": 0, "attempts": 1, "error": "x"}
+    path.write_text(json.dumps(good) + "\n" + '{"cell": "", "planner": "myo')
+    log = ResultsLog(path)
+    log.append({**good, "trial": 1})
+    log.close()
+    assert [json.loads(x)["trial"] for x in path.read_text().splitlines()] == [0, 1]
+
+
+# --- retries and failures ----------------------------------------------------------------------
+SMALL = ["experiment", "--planners", "random,myopic", "--trials", "3", "--steps", "3",
+         "--iterations", "10", "--seed", "5", "--workers", "2", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory) -> Path:
+    """SMALL run without failures: the reference files."""
+    out = tmp_path_factory.mktemp("clean") / "run"
+    assert main([*SMALL, "--out", str(out)]) == 0
+    return out
+
+
+def test_failing_run_is_retried_then_reported_and_resume_completes_it(tmp_path, monkeypatch,
+                                                                      capsys, clean):
+    # myopic trial 1 fails every attempt; random trial 0 fails once, then succeeds.
+    monkeypatch.setenv(FAIL_ENV, "myopic:1,random:0:1")
+    out = tmp_path / "failing"
+    assert main([*SMALL, "--retries", "2", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "myopic trial 1 FAILED after 3 attempts: InjectedFailure" in err
+    assert "random trial 0 failed (attempt 1 of 3), retrying" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failures"] == [{
+        "planner": "myopic", "trial": 1, "attempts": 3,
+        "error": f"InjectedFailure: injected failure of myopic trial 1 (attempt 3, {FAIL_ENV})"}]
+    assert summary["planners"]["myopic"]["trials"] == 2
+    assert summary["planners"]["myopic"]["failed"] == 1
+    assert summary["planners"]["random"]["trials"] == 3
+    rows = (out / "trials.csv").read_text().splitlines()[1:]
+    assert not any(r.startswith("myopic,1,") for r in rows)
+    clean_rows = (clean / "trials.csv").read_text().splitlines()[1:]
+    assert rows == [r for r in clean_rows if not r.startswith("myopic,1,")]
+
+    # The failure was transient after all: resuming runs just that trial again.
+    monkeypatch.delenv(FAIL_ENV)
+    assert main(["experiment", "--resume", str(out), "--quiet"]) == 0
+    _same_files(out, clean)
+    assert len(_records(out)) == 2 * 3 + 1  # 6 results + the failure they superseded
+
+
+def test_a_lost_worker_costs_only_a_retry(tmp_path, monkeypatch, capsys, clean):
+    # The worker running myopic trial 2 dies (os._exit) on the first attempt: the pool
+    # breaks, the runs in flight (at most --workers of them) are retried on a new pool.
+    monkeypatch.setenv(FAIL_ENV, "myopic:2:1:crash")
+    out = tmp_path / "lost"
+    assert main([*SMALL, "--retries", "1", "--out", str(out)]) == 0
+    assert "BrokenProcessPool" in capsys.readouterr().err
+    _same_files(out, clean)
+    assert json.loads((out / "summary.json").read_text())["failures"] == []
+    retried = [r for r in _records(out) if r["attempts"] > 1]
+    assert 1 <= len(retried) <= 2  # myopic trial 2, and the run beside it on the other worker
+    assert ("myopic", 2) in {(r["planner"], r["trial"]) for r in retried}
+
+
+def test_resume_refuses_changed_flags_and_foreign_folders(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main([*SMALL, "--trials", "1", "--out", str(out)]) == 0
+    capsys.readouterr()
+    cases = {
+        "changed trials": (["experiment", "--resume", str(out), "--trials", "2"],
+                           "the flags change experiment.trials (1 recorded, 2 now)"),
+        "changed kappa": (["experiment", "--resume", str(out), "--kappa", "2"],
+                          "experiment.mission.kappa (5.0 recorded, 2.0 now)"),
+        "not a run folder": (["experiment", "--resume", str(tmp_path)], "no config.json"),
+        "fresh run into a run": ([*SMALL, "--trials", "1", "--out", str(out)],
+                                 "already holds a run"),
+    }
+    for case, (argv, message) in cases.items():
+        assert main(argv) == 2, case
+        lines = capsys.readouterr().err.splitlines()
+        assert len(lines) == 1 and lines[0].startswith("bopomdp: error: "), case
+        assert message in lines[0], (case, lines[0])
+    # Flags equal to the recorded ones, and execution flags, are fine.
+    assert main(["experiment", "--resume", str(out), "--trials", "1", "--kappa", "5",
+                 "--workers", "1", "--retries", "0", "--quiet"]) == 0
+
+
+# --- sweeps ------------------------------------------------------------------------------------
+SWEEP = """\
+terrains = ["two_pits", "hills"]
+kappas = [1.0, 5.0]
+depths = [2]
+planners = ["random", "myopic"]
+trials = 2
+steps = 3
+seed = 4
+[mission]
+iterations = 10
+"""
+
+
+def test_sweep_writes_a_folder_per_cell_and_the_combined_table(tmp_path, capsys):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SWEEP)
+    out = tmp_path / "sweep"
+    assert main(["experiment", "--sweep", str(sweep), "--workers", "2", "--quiet",
+                 "--out", str(out)]) == 0
+    names = [c.name for c in SweepSpec.from_toml(sweep).cells()]
+    assert names == ["two_pits_kappa1_depth2_std", "two_pits_kappa5_depth2_std",
+                     "hills_kappa1_depth2_std", "hills_kappa5_depth2_std"]
+    for name in names:
+        for f in (*FILES, "summary.json"):
+            assert (out / name / f).exists(), (name, f)
+    rows = json.loads((out / "sweep.json").read_text())["rows"]
+    assert [(r["cell"], r["planner"]) for r in rows] == [(n, p) for n in names
+                                                         for p in ("random", "myopic")]
+    csv_lines = (out / "sweep.csv").read_text().splitlines()
+    assert len(csv_lines) == 1 + 8 and csv_lines[0].startswith("cell,terrain,kappa,depth")
+    md = (out / "sweep.md").read_text()
+    assert md.count("\n| ") == 2 + 8  # header, separator, one row per cell and planner
+    # A cell is exactly the single experiment with the same settings.
+    single = tmp_path / "single"
+    assert main(["experiment", "--terrain", "hills", "--kappa", "5", "--depth", "2",
+                 "--planners", "random,myopic", "--trials", "2", "--steps", "3",
+                 "--iterations", "10", "--seed", "4", "--quiet", "--out", str(single)]) == 0
+    _same_files(out / "hills_kappa5_depth2_std", single)
+    cell = json.loads((out / "hills_kappa5_depth2_std" / "summary.json").read_text())
+    row = rows[3 * 2 + 1]
+    assert row["rmse_mean"] == cell["planners"]["myopic"]["rmse"]["mean"]
+    assert [row["rmse_ci95_lo"], row["rmse_ci95_hi"]] == cell["planners"]["myopic"]["rmse"][
+        "ci95"]
+
+
+@pytest.mark.parametrize("text, flags, message", [
+    ("colour = 1\n" + SWEEP, [], "unknown sweep key 'colour'"),
+    (SWEEP + "colour = 1\n", [], "unknown mission key 'colour' in [mission]"),
+    (SWEEP.replace("kappas = [1.0, 5.0]", "kappas = [1.0, -5.0]"), [],
+     "kappas must hold non-negative numbers, got -5.0"),
+    (SWEEP.replace("depths = [2]", "depths = []"), [], "depths must be a non-empty list"),
+    (SWEEP.replace('planners = ["random", "myopic"]', 'planners = ["random", "nope"]'), [],
+     "unknown planner 'nope'"),
+    (SWEEP.replace('terrains = ["two_pits", "hills"]\n', ""), [],
+     "missing sweep key 'terrains'"),
+    (SWEEP + "kappa = 2\n", [], "[mission] may not set 'kappa'"),
+    (SWEEP.replace("trials = 2", "trials = 0"), [], "trials must be a positive integer"),
+    (SWEEP, ["--kappa", "3"], "--kappa conflicts with a sweep"),
+    ("terrains = [", [], "malformed TOML"),
+])
+def test_bad_sweep_file_is_one_line_and_status_2(tmp_path, capsys, text, flags, message):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(text)
+    assert main(["experiment", "--sweep", str(sweep), *flags, "--out",
+                 str(tmp_path / "o")]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("bopomdp: error: "), lines
+    assert message in lines[0], lines[0]
