@@ -6,8 +6,9 @@ Run: .venv/bin/python benchmarks/bench_experiment.py [--trials 16] [--steps 25]
 Each run is one BO-POMDP trial on two_pits (MCTS depth 3; ~1 s a trial with the defaults,
 so per-task overheads do not dominate). For each executor and worker count it prints the
 best wall time of `--repeat` runs (the least disturbed by other load on the machine; the
-1-minute load average is printed too), trials per second, and the 2-worker / 1-worker
-speed-up.
+1-minute load average is printed too), trials per second, the CPU seconds the workers
+spent (from /proc/PID/stat) and the cores they got (CPU / wall: 2.0 means two whole cores,
+less means something else on the machine took them), and the 2-worker / 1-worker speed-up.
 Target (issue 7): 2 workers at least 1.7x one worker.
 
 Start-up is excluded from the timed part: Ray is started once (ray.init(num_cpus=2),
@@ -24,6 +25,7 @@ import argparse
 import logging
 import os
 import time
+from pathlib import Path
 
 for _k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_k, "1")  # one BLAS thread, as in every worker
@@ -34,11 +36,21 @@ from flight.mission import MissionConfig  # noqa: E402
 from flight.sweep import RunPlan, execute  # noqa: E402
 
 
-def timed(plan: RunPlan, executor) -> tuple[float, dict]:
-    """Wall time (s) of every job of `plan` on an entered, warmed-up executor."""
-    t0 = time.perf_counter()
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU time of the processes `pids`, seconds (Linux /proc)."""
+    total = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime (stat fields 14, 15)
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def timed(plan: RunPlan, executor, pids: list[int]) -> tuple[float, float, dict]:
+    """(wall s, worker CPU s, records) of every job of `plan` on an entered, warmed-up
+    executor whose workers are `pids`."""
+    c0, t0 = cpu_seconds(pids), time.perf_counter()
     records, _ = execute(plan, RunOptions(retries=0), None, progress=False, executor=executor)
-    return time.perf_counter() - t0, records
+    return time.perf_counter() - t0, cpu_seconds(pids) - c0, records
 
 
 def deterministic(records: dict) -> dict:
@@ -73,19 +85,21 @@ def main() -> None:
             rates[name] = {}
             for workers in (1, 2):
                 executor = make(workers=workers)
-                walls = []
+                runs = []
                 with executor:
-                    executor.warm_up(config)  # start-up excluded from the timing
+                    pids = executor.warm_up(config)  # start-up excluded from the timing
+                    assert len(pids) == workers, f"{name}: warmed {len(pids)} workers"
                     for _ in range(args.repeat):
-                        wall, records = timed(plan, executor)
-                        walls.append(wall)
+                        wall, cpu, records = timed(plan, executor, pids)
+                        runs.append((wall, cpu))
                         if reference is None:
                             reference = deterministic(records)
                         assert deterministic(records) == reference, f"{name}: other results"
-                wall = min(walls)
+                wall, cpu = min(runs)
                 rates[name][workers] = args.trials / wall
                 print(f"{name:>10}, {workers} worker{'s' if workers > 1 else ' '}: "
-                      f"{wall:6.2f} s, {rates[name][workers]:5.2f} trials/s")
+                      f"{wall:6.2f} s, {rates[name][workers]:5.2f} trials/s, worker CPU "
+                      f"{cpu:6.2f} s, {cpu / wall:4.2f} cores")
     finally:
         ray.shutdown()
     for name, r in rates.items():

@@ -21,6 +21,7 @@ import numpy as np
 
 PROG = "bopomdp"
 EXIT_USAGE = 2
+EXIT_FAILSAFE = 3  # issue 6: a failsafe stopped the flight (link lost, too low, geofence)
 
 
 class UsageError(ValueError):
@@ -67,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "(SHA-256); unsigned frames are then refused")
     fly.add_argument("--link-timeout", type=float, default=10.0, metavar="S",
                      help="seconds to wait for the vehicle's heartbeat and acks (default 10)")
+    fly.add_argument("--time-limit", type=float, default=None, metavar="S",
+                     help="mission time limit, wall seconds from take-off: then hold and "
+                          "land (status time_limit in summary.json)")
     fly.add_argument("--quiet", action="store_true", help="no per-step progress lines")
     fly.add_argument("--rerun", nargs="+", default=["file"], metavar="MODE",
                      help="file (flight.rrd in the run folder, default), spawn (a live "
@@ -94,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--duration", type=float, default=None, help="exit after S wall seconds")
     sitl.add_argument("--stats", default=None, metavar="FILE",
                       help="write setpoint timing and bad-frame counts as JSON on exit")
+    # Issue 6, for the fault tests (tests/test_sitl_faults.py):
+    sitl.add_argument("--stop-heartbeat-after", type=float, default=None, metavar="S",
+                      help="testing: stop sending HEARTBEAT S wall seconds after arming")
+    sitl.add_argument("--range-fault", default=None, metavar="KIND[@S]",
+                      help="testing: DISTANCE_SENSOR goes stuck or invalid S sim seconds "
+                           "after arming")
 
     view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
     view.add_argument("run", help="a run folder (or its flight.rrd)")
@@ -143,6 +153,28 @@ def _make_mavlink_link(spec: str, terrain, config, faults=()):
                                                            speed=config.speed), key)
 
 
+def _sitl_faults(args: argparse.Namespace) -> dict:
+    """Issue 6: SitlVehicle's test-only fault options from --stop-heartbeat-after and
+    --range-fault KIND[@SIM_S]."""
+    faults: dict[str, Any] = {}
+    if args.stop_heartbeat_after is not None:
+        if not args.stop_heartbeat_after >= 0:
+            raise UsageError(f"--stop-heartbeat-after must be >= 0, got "
+                             f"{args.stop_heartbeat_after}")
+        faults["heartbeat_stop_s"] = args.stop_heartbeat_after
+    if args.range_fault is not None:
+        kind, _, start = args.range_fault.partition("@")
+        try:
+            faults["range_fault_start"] = float(start) if start else 0.0
+        except ValueError:
+            raise UsageError(f"--range-fault takes KIND[@SIM_S], got {args.range_fault!r}") \
+                from None
+        if kind not in ("stuck", "invalid"):
+            raise UsageError(f"--range-fault must be stuck or invalid, got {kind!r}")
+        faults["range_fault"] = kind
+    return faults
+
+
 def _sitl(args: argparse.Namespace) -> int:
     """Issue 6: `bopomdp sitl`."""
     from flight.mavlink_link import load_signing_key
@@ -166,7 +198,8 @@ def _sitl(args: argparse.Namespace) -> int:
     print(f"sitl: {args.terrain} twin on udp {args.host}:{args.port} at {args.speed:g}x real "
           f"time{' (signed)' if key else ''}", flush=True)
     stats = serve(terrain, args.port, args.host, args.speed, key, start, args.seed,
-                  args.duration, Path(args.stats) if args.stats else None)
+                  args.duration, Path(args.stats) if args.stats else None,
+                  faults=_sitl_faults(args))
     print(f"sitl: {stats.setpoints} setpoints, {stats.bad_frames} bad frames", flush=True)
     return 0
 
@@ -258,7 +291,8 @@ def _fly(args: argparse.Namespace) -> int:
         from flight.defence import DefenceConfig
 
         result = run_mission(config, link, planner, terrain, start_rng, out_dir=out,
-                             on_step=progress, defence=DefenceConfig(), resume=resume)
+                             on_step=progress, defence=DefenceConfig(), resume=resume,
+                             guard=_mission_guard(args))  # issue 6: guard
         link.land()
     finally:
         link.close()
@@ -281,6 +315,9 @@ def _fly(args: argparse.Namespace) -> int:
         "link": link_kind,
         "status": result.status,
         "rejected": result.rejected,
+        # Issue 6: why a failsafe stopped the flight; telemetry the MAVLink link refused.
+        "stop_reason": result.reason,
+        "telemetry_rejected": dict(getattr(getattr(link, "telemetry", None), "rejected", {})),
         "faults": [str(f) for f in faults],
         "wall_time_s": wall,
         "config": _json_config(config),
@@ -290,6 +327,29 @@ def _fly(args: argparse.Namespace) -> int:
     report.plot_belief(out / "belief.png", grid, terrain, result.path)
     print(f"RMSE {summary['rmse']:.4f} m (prior {summary['prior_rmse']:.4f} m), WRMSE "
           f"{summary['wrmse']:.4f} m, MNLL {summary['mnll']:.3f}; wrote {out}")
+    return _failsafe_exit(result)  # issue 6
+
+
+def _mission_guard(args: argparse.Namespace):
+    """Issue 6: a MissionGuard for --time-limit, or None."""
+    if getattr(args, "time_limit", None) is None:
+        return None
+    from flight.failsafe import FailsafeConfig, MissionGuard
+
+    if not args.time_limit > 0:
+        raise UsageError(f"--time-limit must be > 0, got {args.time_limit}")
+    return MissionGuard(FailsafeConfig(mission_time_s=args.time_limit))
+
+
+def _failsafe_exit(result) -> int:
+    """Issue 6: 0, or EXIT_FAILSAFE with one line on stderr when a link failsafe (link
+    lost, too low, geofence) stopped the flight; a time limit is a clean stop (a line on
+    stdout, 0)."""
+    if result.status == "time_limit":
+        print(f"{PROG}: stopped: {result.reason}; landed")
+    elif result.status in ("link_lost", "low_altitude", "geofence_breach"):
+        print(f"{PROG}: error: failsafe {result.status}: {result.reason}", file=sys.stderr)
+        return EXIT_FAILSAFE
     return 0
 
 

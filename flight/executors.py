@@ -219,10 +219,11 @@ class LocalExecutor:
                 out.append((f, None if exc else f.result(), exc))
         return out
 
-    def warm_up(self, config: ExperimentConfig | None = None) -> None:
-        """Start every worker and warm it up with `config` (_warm; so timing excludes it)."""
+    def warm_up(self, config: ExperimentConfig | None = None) -> list[int]:
+        """Start every worker and warm it up with `config` (_warm; so timing excludes it);
+        returns the worker process ids."""
         pool = self._live_pool()
-        list(pool.map(_warm, [config] * self.workers))
+        return sorted(set(pool.map(_warm, [config] * self.workers)))
 
     def cancel(self) -> None:
         if self._pool is not None:
@@ -259,6 +260,7 @@ class RayExecutor:
 
         self._ray = ray
         if not ray.is_initialized():
+            _check_reachable(self.address)
             kwargs: dict[str, Any] = dict(include_dashboard=False, logging_level=logging.WARNING,
                                           log_to_driver=False,
                                           runtime_env={"env_vars": dict(THREAD_ENV)})
@@ -268,6 +270,10 @@ class RayExecutor:
                 if self.address is not None and self.address.startswith("ray://"):
                     kwargs.pop("include_dashboard")  # not a client option
                 ray.init(address=self.address, **kwargs)
+            except ImportError as exc:  # ray:// needs the client extra (grpcio)
+                raise ConfigError(f"cannot connect to Ray at {self.address}: {exc} (Ray "
+                                  f"client addresses need: pip install 'ray[client]')"
+                                  ) from None
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 raise ConfigError(f"cannot connect to Ray at {self.address or 'local'}: "
                                   f"{' '.join(str(exc).split())}") from None
@@ -304,11 +310,17 @@ class RayExecutor:
         self._refs = [r for r in self._refs if r.hex() not in finished]
         return out
 
-    def warm_up(self, config: ExperimentConfig | None = None) -> None:
-        """Start `workers` worker processes and warm each up with `config` (_warm)."""
+    def warm_up(self, config: ExperimentConfig | None = None) -> list[int]:
+        """Start `workers` worker processes and warm each up with `config` (_warm); returns
+        their process ids (on this machine for a local Ray)."""
         warm = self._ray.remote(num_cpus=1)(_warm).options(
             runtime_env={"env_vars": dict(THREAD_ENV)})
-        self._ray.get([warm.remote(config) for _ in range(self.workers)])
+        pids: set[int] = set()
+        for _ in range(10):  # a worker that starts late lets another take its warm-up: again
+            pids |= set(self._ray.get([warm.remote(config) for _ in range(self.workers)]))
+            if len(pids) >= self.workers:
+                break
+        return sorted(pids)
 
     def cancel(self) -> None:
         if self._ray is None:
@@ -319,6 +331,24 @@ class RayExecutor:
             except Exception:  # noqa: BLE001 (already finished or gone)
                 pass
         self._refs = []
+
+
+def _check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """ConfigError unless HOST:PORT (or ray://HOST:PORT) accepts a TCP connection within
+    timeout_s seconds: ray.init would otherwise retry an unreachable head for minutes."""
+    if address is None or address == "auto":
+        return
+    import socket
+
+    hostport = address.removeprefix("ray://")
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"bad Ray address {address!r}: use auto, HOST:PORT or "
+                          f"ray://HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ConfigError(f"cannot reach Ray at {address}: {exc.strerror or exc}") from None
 
 
 def make_executor(options: RunOptions) -> LocalExecutor | RayExecutor:

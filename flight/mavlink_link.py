@@ -144,6 +144,29 @@ ARDUCOPTER_GUIDED = 4
 TYPE_MASK_PVA_YAW = 0b0000_1000_0000_0000
 
 
+MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD = 20, 12
+ODOMETRY_MAX_SKEW_S = 1.0  # ODOMETRY time_usec must agree with time_boot_ms this well
+
+
+def odometry_pose(m: dict) -> tuple[float, np.ndarray, np.ndarray, np.ndarray] | None:
+    """(vehicle time s, position ENU m (3,), velocity ENU m/s (3,), attitude quaternion
+    body FLU -> ENU w-first (4,)) of an ODOMETRY message's fields, or None if it is not a
+    local-frame pose (frame_id LOCAL_NED or LOCAL_FRD) or its quaternion is not a unit one.
+    Velocity is in child_frame_id's frame: BODY_FRD is rotated into NED by q."""
+    if int(m["frame_id"]) not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD):
+        return None
+    q_ned = np.asarray(m["q"], dtype=float)
+    n = float(np.linalg.norm(q_ned)) if np.all(np.isfinite(q_ned)) else math.nan
+    if not abs(n - 1.0) < 1e-2:  # NaN fails too; 1e-2: float32 fields, rounding only
+        return None
+    q_ned = q_ned / n
+    v = np.array([m["vx"], m["vy"], m["vz"]], dtype=float)
+    if int(m["child_frame_id"]) == MAV_FRAME_BODY_FRD:
+        v = quat_matrix(q_ned) @ v
+    p = ned_to_enu(np.array([m["x"], m["y"], m["z"]], dtype=float))
+    return m["time_usec"] / 1e6, p, ned_to_enu(v), quat_ned_to_enu(q_ned)
+
+
 def px4_custom_mode(main: int, sub: int = 0) -> int:
     """PX4's custom_mode word: main mode in bits 16-23, sub mode in bits 24-31."""
     return (main << 16) | (sub << 24)
@@ -364,8 +387,8 @@ def _worker_main(device: str, baud: int | None, signing_key: bytes | None, fence
                     if mtype != "ATTITUDE" and all(math.isfinite(v) for v in (msg.x, msg.y,
                                                                             msg.z)):
                         last_pose = now
-                    t_ms = msg.time_usec / 1000.0 if mtype == "ODOMETRY" else msg.time_boot_ms
-                    clock.observe(now, t_ms / 1000.0)
+                    if mtype != "ODOMETRY":  # its time base is checked by the link
+                        clock.observe(now, msg.time_boot_ms / 1000.0)
                 fields_ = msg.to_dict()
                 fields_["_src"] = (msg.get_srcSystem(), msg.get_srcComponent())
                 outbox.put(("msg", mtype, fields_, now))
@@ -520,6 +543,7 @@ class MavlinkLink:
         self.telemetry = TelemetryFilter(self.config.failsafe)
         self.events: list[tuple] = []
         self.link_state = "ok"  # "ok", "hold" (link lost, holding) or "landed"
+        self.uses_odometry = False  # ODOMETRY seen and consistent: it is the pose
         self.stats: dict = {}
         self.altitude = 0.0
         self.armed = False
@@ -585,7 +609,7 @@ class MavlinkLink:
             if self.autopilot is None:
                 self.autopilot = int(m["autopilot"])
             self.armed = bool(m["base_mode"] & MAV_MODE_FLAG_SAFETY_ARMED)
-        elif mtype == "LOCAL_POSITION_NED":
+        elif mtype == "LOCAL_POSITION_NED" and not self.uses_odometry:
             p = ned_to_enu(np.array([m["x"], m["y"], m["z"]]))
             v = ned_to_enu(np.array([m["vx"], m["vy"], m["vz"]]))
             if self.telemetry.pose(p, v):
@@ -593,7 +617,7 @@ class MavlinkLink:
                 self._clock.observe(wall, t)
                 self._pos.append((t, p))
                 self._last_rx = wall
-        elif mtype == "ATTITUDE":
+        elif mtype == "ATTITUDE" and not self.uses_odometry:
             if self.telemetry.attitude(m["roll"], m["pitch"], m["yaw"]):
                 q = quat_ned_to_enu(euler_to_quat(m["roll"], m["pitch"], m["yaw"]))
                 self._att.append((m["time_boot_ms"] / 1000.0, q))
@@ -604,9 +628,32 @@ class MavlinkLink:
                                      int(m.get("signal_quality", 0))))
         elif mtype == "COMMAND_ACK":
             self._acks.append(m)
+        elif mtype == "ODOMETRY":
+            self._odometry(m, wall)
         for buf in (self._pos, self._att, self._ranges):
             if len(buf) > 20000:
                 del buf[:10000]
+
+    def _odometry(self, m: dict, wall: float) -> None:
+        """ODOMETRY, when the vehicle sends it, replaces LOCAL_POSITION_NED and ATTITUDE as
+        the pose (one message, one timestamp for position and attitude). Used only once its
+        time_usec agrees with the boot-time stamps already seen (a vehicle stamping it with
+        UNIX time would break the vehicle clock); otherwise ignored and counted."""
+        pose = odometry_pose(m)
+        if pose is None:
+            self.telemetry.rejected["odometry"] += 1
+            return
+        t, p, v, q = pose
+        if not self.uses_odometry:
+            if not self._pos or abs(t - self._pos[-1][0]) > ODOMETRY_MAX_SKEW_S:
+                self.telemetry.rejected["odometry"] += 1
+                return
+            self.uses_odometry = True
+        if self.telemetry.pose(p, v):
+            self._clock.observe(wall, t)
+            self._pos.append((t, p))
+            self._att.append((t, q))
+            self._last_rx = wall
 
     def _wait(self, cond, timeout: float, message: str) -> None:
         deadline = time.monotonic() + timeout

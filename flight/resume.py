@@ -142,6 +142,7 @@ def read_steps(path: Path) -> list[dict[str, Any]]:
         rec["step"] = _int(rec["step"], "step", where)
         if rec["step"] != len(out):
             raise ResumeError(f"{where}: step {rec['step']} out of order (expected {len(out)})")
+        rec["decision"] = _int(rec["decision"], "decision", where)
         for key in STEP_COLUMNS[2:-1]:
             rec[key] = _float(rec[key], key, where)
         for key in ("end_x", "end_y", "end_heading", "reward", "planning_time_s"):

@@ -112,7 +112,8 @@ class SitlVehicle:
                  range_fault: str | None = None, range_fault_start: float = 0.0) -> None:
         """Fault options for tests: heartbeat_stop_s, stop sending HEARTBEAT this many wall
         seconds after arming (telemetry goes on); range_fault "stuck" (the last valid
-        reading, repeated) or "invalid" (signal_quality 1) from range_fault_start sim s."""
+        reading, repeated) or "invalid" (signal_quality 1) from range_fault_start sim s after
+        arming."""
         from flight.twin_link import make_twin_link
 
         if not speed > 0:
@@ -145,6 +146,7 @@ class SitlVehicle:
         self.range_fault_start = float(range_fault_start)
         self.heartbeat_stop_s = heartbeat_stop_s
         self.armed_wall: float | None = None
+        self.armed_sim: float | None = None
         self._last_cm = 0
         self._tick_n = 0
         self._next_1hz = -math.inf
@@ -192,7 +194,7 @@ class SitlVehicle:
             result = self._command(int(msg.command), msg, wall)
             self.stats.command_log.append((wall, int(msg.command), int(result)))
             if int(msg.command) == 400 and self.armed and self.armed_wall is None:
-                self.armed_wall = wall
+                self.armed_wall, self.armed_sim = wall, self.sim_time
             self.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(),
                                       msg.get_srcComponent())
         elif mtype == "SET_MODE":
@@ -375,7 +377,8 @@ class SitlVehicle:
     def _range_cm(self) -> tuple[int, int]:
         """(current_distance cm, signal_quality): 100 for a valid reading, 1 (invalid) with
         current = max when the sensor model gave none."""
-        fault = self.range_fault if self.sim_time >= self.range_fault_start else None
+        fault = (self.range_fault if self.armed_sim is not None
+                 and self.sim_time - self.armed_sim >= self.range_fault_start else None)
         if fault == "stuck":
             return self._last_cm or self._min_cm + 10, 100
         sim = self.link.sim

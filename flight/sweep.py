@@ -526,7 +526,8 @@ def _csv_text(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def prepare_run(plan: RunPlan, out: str | Path, resume: bool) -> Path:
-    """Create (or check, on resume) the run folder and record the plan in config.json."""
+    """Check the plan's terrains, create the run folder, and check that it is new (or, on
+    resume, that it records this very plan). config.json is written by record_plan."""
     from flight.experiment import build_terrain, prepare_out_dir
 
     for cell in plan.cells:  # fail fast, in the driver, on a bad terrain or altitude
@@ -542,9 +543,13 @@ def prepare_run(plan: RunPlan, out: str | Path, resume: bool) -> Path:
     elif path.exists() or (out / RESULTS_FILE).exists():
         raise SweepError(f"{out} already holds a run: resume it with --resume {out}, or "
                          f"choose another --out")
-    else:
-        write_atomic(path, json.dumps(record, indent=2) + "\n")
     return out
+
+
+def record_plan(plan: RunPlan, out: Path) -> None:
+    """Write config.json (once: a resumed folder keeps its own)."""
+    if not (out / CONFIG_FILE).exists():
+        write_atomic(out / CONFIG_FILE, json.dumps(plan.record(), indent=2) + "\n")
 
 
 def run_plan(plan: RunPlan, out: str | Path, options: RunOptions | None = None,
@@ -556,17 +561,21 @@ def run_plan(plan: RunPlan, out: str | Path, options: RunOptions | None = None,
     """
     options = options or RunOptions()
     out = prepare_run(plan, out, resume)
-    log = ResultsLog(out / RESULTS_FILE)
-    t0 = time.perf_counter()
-    try:
-        records, workers = execute(plan, options, log, progress)
-    except KeyboardInterrupt:
-        sys.stderr.write(f"\nexperiment: interrupted; every finished run is saved in {out} "
-                         f"(continue with: bopomdp experiment --resume {out})\n")
-        raise
-    finally:
-        log.close()
-    wall = time.perf_counter() - t0
+    # Connect the executor before recording the run, so a bad Ray address leaves no run
+    # folder behind that would then need --resume.
+    with make_executor(options) as executor:
+        record_plan(plan, out)
+        log = ResultsLog(out / RESULTS_FILE)
+        t0 = time.perf_counter()
+        try:
+            records, workers = execute(plan, options, log, progress, executor=executor)
+        except KeyboardInterrupt:
+            sys.stderr.write(f"\nexperiment: interrupted; every finished run is saved in "
+                             f"{out} (continue with: bopomdp experiment --resume {out})\n")
+            raise
+        finally:
+            log.close()
+        wall = time.perf_counter() - t0
     summaries: dict[str, dict[str, Any]] = {}
     all_failures = []
     for cell in plan.cells:

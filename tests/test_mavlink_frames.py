@@ -109,3 +109,48 @@ def test_signing_key_file_and_passphrase(tmp_path):
     assert load_signing_key(tmp_path / "k.txt") == hashlib.sha256(b"correct horse").digest()
     with pytest.raises(LinkError):
         load_signing_key(tmp_path / "missing")
+
+
+def _odometry_fields(frame_id, child, p_ned, q_ned, v_child):
+    """An ODOMETRY frame packed and parsed back by pymavlink (float32 on the wire)."""
+    import os
+
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink.dialects.v20 import common as mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    m = mav.odometry_encode(12_345_678, frame_id, child, *p_ned, list(q_ned), *v_child,
+                            0, 0, 0, [math.nan] * 21, [math.nan] * 21)
+    parser = mavlink.MAVLink(None)
+    (back,) = parser.parse_buffer(m.pack(mav))
+    return back.to_dict()
+
+
+@settings(max_examples=50)
+@given(vec3, vec3, st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), angle)
+def test_odometry_pose_agrees_with_local_position_and_attitude(p_ned, v_ned, roll, pitch, yaw):
+    from flight.mavlink_link import MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_NED, odometry_pose
+
+    q_ned = euler_to_quat(roll, pitch, yaw)  # what ATTITUDE's Euler angles give
+    v_body = quat_matrix(q_ned).T @ v_ned  # PX4 sends the velocity in the body frame
+    t, p, v, q = odometry_pose(_odometry_fields(MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD,
+                                                p_ned, q_ned, v_body))
+    assert t == 12.345678
+    # Tolerances: float32 fields, 2^-24 = 6e-8 relative: positions up to 1e3 m round by
+    # < 6.1e-5 m; the velocity goes through float32 q and v (|v| <= 1.8e3 m/s): < 1e-6 |v|.
+    assert np.allclose(p, ned_to_enu(p_ned), rtol=0, atol=1e-4)
+    assert np.allclose(v, ned_to_enu(v_ned), rtol=0, atol=1e-6 * (1 + np.abs(v_ned).max()))
+    q_ref = quat_ned_to_enu(q_ned)
+    assert min(np.abs(q - q_ref).max(), np.abs(q + q_ref).max()) < 1e-6
+
+
+def test_odometry_outside_a_local_frame_or_with_a_bad_quaternion_is_refused():
+    from flight.mavlink_link import MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_NED, odometry_pose
+
+    z = np.zeros(3)
+    assert odometry_pose(_odometry_fields(MAV_FRAME_BODY_FRD, MAV_FRAME_BODY_FRD, z,
+                                          [1, 0, 0, 0], z)) is None
+    assert odometry_pose(_odometry_fields(MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, z,
+                                          [math.nan, 0, 0, 0], z)) is None
+    assert odometry_pose(_odometry_fields(MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, z,
+                                          [0.5, 0, 0, 0], z)) is None

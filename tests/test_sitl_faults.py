@@ -1,0 +1,190 @@
+"""Failsafes end to end: `bopomdp sitl` in a subprocess with a test-only fault, flown over
+real UDP by `bopomdp fly --link mavlink://` or a MavlinkLink; every assertion is on what the
+*vehicle* received (its --stats log), or on the run folder.
+
+Wall times in the sitl's log are its time.monotonic(); on Linux that is CLOCK_MONOTONIC,
+shared by every process of the machine, so they compare with this process's clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+
+from flight.cli import EXIT_FAILSAFE, main  # noqa: E402
+from flight.failsafe import FailsafeConfig, GeofenceBreach  # noqa: E402
+from flight.mavlink_link import LinkError, MavlinkConfig, MavlinkLink  # noqa: E402
+from planner.actions import ActionSet, Pose  # noqa: E402
+
+FS = FailsafeConfig()  # the limits the CLI's link flies with
+HB_PERIOD_S = 1.0  # the sitl's heartbeat period (wall)
+SLACK_S = 0.3  # scheduling on a loaded 2-core machine: worker loop 5 ms, sitl loop 5 ms,
+# plus process wake-ups; measured < 0.05 s when idle
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def _sitl(tmp_path, *extra: str):
+    """A sitl vehicle at 5x real time on a free port; yields (link spec, stats path). The
+    stats JSON is written when the process is terminated (end of the block)."""
+    port = _free_udp_port()
+    stats = tmp_path / f"sitl-{port}.json"
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", "sitl", "--port", str(port),
+                             "--speed", "5", "--start", "0,0", "--stats", str(stats), *extra],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        yield f"mavlink://127.0.0.1:{port}", stats
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _fly(tmp_path, link: str, steps: int, *extra: str) -> tuple[int, dict]:
+    (tmp_path / "m.toml").write_text('planner = "random"\nstart = [0.0, 0.0, 0.0]\n')
+    out = tmp_path / "run"
+    rc = main(["fly", "--link", link, "--steps", str(steps), "--config",
+               str(tmp_path / "m.toml"), "--rerun", "off", "--out", str(out), "--quiet",
+               "--link-timeout", "8", *extra])
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json"
+                                                                 ).exists() else {}
+    return rc, summary
+
+
+def test_heartbeat_stops_mission_holds_then_lands_within_deadline(tmp_path, capsys):
+    with _sitl(tmp_path, "--stop-heartbeat-after", "3") as (link, stats_path):
+        rc, summary = _fly(tmp_path, link, 40)  # 40 actions take ~15 s: cut short at ~3 s
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == EXIT_FAILSAFE
+    assert len(err) == 1 and "link_lost" in err[0] and "held, then landed" in err[0]
+    assert summary["status"] == "link_lost" and 0 < summary["steps_flown"] < 40
+    s = json.loads(stats_path.read_text())
+    t_stop = s["heartbeat_stopped_wall"]  # first heartbeat *not* sent
+    assert t_stop is not None
+    lands = [c for c in s["command_log"] if c[1] == 21]  # MAV_CMD_NAV_LAND
+    assert lands and lands[0][2] == 0  # accepted: the vehicle was flying
+    t_land = lands[0][0]
+    # The last heartbeat went out in [t_stop - HB_PERIOD_S, t_stop); the worker holds
+    # link_loss_s after it and lands link_loss_land_s later.
+    deadline = FS.link_loss_s + FS.link_loss_land_s
+    assert t_stop - HB_PERIOD_S + deadline - SLACK_S < t_land < t_stop + deadline + SLACK_S
+    sp = np.array(s["setpoint_log"])  # (wall, x, y, z, offboard)
+    before = sp[(sp[:, 0] > t_stop - 2.0) & (sp[:, 0] < t_stop - HB_PERIOD_S)]
+    assert np.ptp(before[:, 1:3], axis=0).max() > 0.2  # it was flying actions
+    # The hold: every setpoint between hold and land is one point (bit-equal floats).
+    hold = sp[(sp[:, 0] > t_land - FS.link_loss_land_s + SLACK_S) & (sp[:, 0] < t_land)]
+    assert len(hold) > 20 and np.ptp(hold[:, 1:4], axis=0).max() == 0.0
+    # Then no setpoint at all (a landing vehicle gets none); 50 ms for frames in flight.
+    assert not np.any(sp[:, 0] > t_land + 0.05)
+
+
+def test_geofence_breach_is_refused_and_nothing_outside_is_sent(tmp_path):
+    with _sitl(tmp_path) as (spec, stats_path):
+        link = MavlinkLink(spec, (-2.0, 2.0, -2.0, 2.0), MavlinkConfig(link_timeout=8.0))
+        fence = link.fence  # the area grown by 1 m: |x|, |y| <= 3 m, z in [-1, 20] m
+        try:
+            link.start(Pose(0.0, 0.0, 0.0), 3.0)
+            far = ActionSet(length=5.0).all_actions(link.pose())[2]  # 5 m straight on
+            with pytest.raises(GeofenceBreach):
+                link.fly(far)
+            # Past the action check, the worker checks every setpoint: a go-to 10 m east is
+            # cut at the fence and held there.
+            here = link._latest_pose()[1]
+            link._stream({"kind": "goto", "start": here, "end": [10.0, here[1], 3.0],
+                          "yaw": 0.0, "speed": 1.0})
+            t_end = time.monotonic() + 2.0  # 7 m at 1 m/s vehicle time = 1.4 s wall at 5x
+            while time.monotonic() < t_end:
+                link._drain(0.05)
+            assert any(e[0] == "fence_refused" for e in link.events)
+            link.land()
+        finally:
+            link.close()
+    assert link.stats["refused"] > 0
+    sp = np.array(json.loads(stats_path.read_text())["setpoint_log"])
+    assert len(sp) > 50
+    assert np.all(fence.contains(sp[:, 1:4]))  # nothing outside the fence on the wire
+    # ...and the go-to did reach the fence, so the check was exercised: one 30 Hz step of
+    # 1 m/s at 5x is 0.17 m.
+    assert sp[:, 1].max() > fence.x1 - 0.2
+
+
+@pytest.mark.parametrize("fault, reason", [("stuck", "range_stuck"),
+                                           ("invalid", "range_invalid")])
+def test_distance_sensor_fault_is_rejected_and_counted(tmp_path, fault, reason):
+    # Fault from 6 sim s after arming: take-off (~3 s) and the 1 s hold are clean, the
+    # first action or two see good readings, the rest see the fault.
+    with _sitl(tmp_path, "--range-fault", f"{fault}@6") as (link, _):
+        rc, summary = _fly(tmp_path, link, 5)
+    assert rc == 0 and summary["status"] == "completed"
+    counts = summary["telemetry_rejected"]
+    # 25 Hz readings, ~1.2 s per action: a stuck reading passes 8 times (stuck_count), then
+    # every one is rejected; an invalid one never passes.
+    assert counts.get(reason, 0) > 40
+    rows = list(csv.DictReader((tmp_path / "run" / "observations.csv").open()))
+    last = [r for r in rows if r["step"] == "5"]
+    assert len(last) == 8 and all(r["valid"] == "0" for r in last)
+    first = [r for r in rows if r["step"] == "1"]
+    assert sum(r["valid"] == "1" for r in first) >= 4  # before the fault: readings good
+
+
+def test_signed_flight_works_and_unsigned_sender_is_ignored(tmp_path):
+    key = tmp_path / "key.txt"
+    key.write_text("test passphrase\n")
+    with _sitl(tmp_path, "--signing-key", str(key)) as (spec, stats_path):
+        rc, summary = _fly(tmp_path, spec, 2, "--signing-key", str(key))
+        t_signed_done = time.monotonic()
+        # Then an unsigned GCS to the same (running, answering) vehicle: refused.
+        link = None
+        with pytest.raises(LinkError):
+            link = MavlinkLink(spec, (-5.0, 5.0, -5.0, 5.0), MavlinkConfig(link_timeout=1.5))
+            link.start(Pose(0.0, 0.0, 0.0), 3.0)
+        if link is not None:
+            link.close()
+    assert rc == 0 and summary["status"] == "completed" and summary["steps_flown"] == 2
+    s = json.loads(stats_path.read_text())
+    assert s["setpoints"] > 30
+    # The unsigned frames were counted bad and none of its commands was handled.
+    assert s["bad_frames"] > 0
+    assert s["command_log"] and max(c[0] for c in s["command_log"]) < t_signed_done
+
+
+def test_signed_link_ignores_an_unsigned_vehicle(tmp_path):
+    key = tmp_path / "key.bin"
+    key.write_bytes(bytes(range(32)))
+    with _sitl(tmp_path) as (spec, _):
+        t0 = time.monotonic()
+        link = None
+        with pytest.raises(LinkError, match="no heartbeat"):
+            link = MavlinkLink(spec, (-5.0, 5.0, -5.0, 5.0), MavlinkConfig(link_timeout=1.5),
+                               signing_key=key.read_bytes())
+        assert link is None and time.monotonic() - t0 < 8  # 1.5 s + spawn start-up
+
+
+def test_time_limit_holds_and_stops_cleanly(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["fly", "--link", "kinematic", "--steps", "5", "--rerun", "off", "--out",
+               str(out), "--quiet", "--time-limit", "1e-9"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "time_limit" and summary["steps_flown"] == 0
+    assert summary["stop_reason"].startswith("mission time limit 1e-09 s reached")
+    assert "stopped: mission time limit" in capsys.readouterr().out
