@@ -47,9 +47,9 @@ def raw_rtf(model: mujoco.MjModel, altitude: float, n_steps: int) -> float:
     return n_steps * model.opt.timestep / (time.perf_counter() - wall0)
 
 
-def mission_wall_time(rerun: str, steps: int, out: str) -> float:
-    """Wall seconds of one `bopomdp fly` (twin, myopic planner so planning is negligible)."""
-    argv = ["fly", "--steps", str(steps), "--planner", "myopic", "--seed", "3", "--out", out,
+def mission_wall_time(rerun: str, steps: int, out: str, planner: str) -> float:
+    """Wall seconds of one `bopomdp fly` on the twin (terrain, kernel, depth: defaults)."""
+    argv = ["fly", "--steps", str(steps), "--planner", planner, "--seed", "3", "--out", out,
             "--quiet", "--rerun", rerun]
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
@@ -59,13 +59,15 @@ def mission_wall_time(rerun: str, steps: int, out: str) -> float:
     return time.perf_counter() - t0
 
 
-def logging_overhead(steps: int, rounds: int) -> tuple[float, float]:
-    """Best-of-rounds wall time of the same flight with and without the rerun file."""
+def logging_overhead(steps: int, rounds: int, planner: str) -> tuple[float, float]:
+    """Best-of-rounds wall time of the same flight with and without the rerun file (one
+    warm-up flight first, so imports and first-call costs count for neither)."""
     with_log, without = [], []
     with tempfile.TemporaryDirectory() as tmp:
+        mission_wall_time("file", 1, f"{tmp}/warm", planner)
         for i in range(rounds):
-            without.append(mission_wall_time("off", steps, f"{tmp}/off{i}"))
-            with_log.append(mission_wall_time("file", steps, f"{tmp}/file{i}"))
+            without.append(mission_wall_time("off", steps, f"{tmp}/off{i}", planner))
+            with_log.append(mission_wall_time("file", steps, f"{tmp}/file{i}", planner))
     return min(with_log), min(without)
 
 
@@ -77,6 +79,8 @@ def main() -> None:
     ap.add_argument("--control-rate", type=float, default=50.0)
     ap.add_argument("--mission-steps", type=int, default=10,
                     help="steps of the flight timed with and without logging")
+    ap.add_argument("--planner", default="bopomdp",
+                    help="planner of that flight (default: the default flight's)")
     args = ap.parse_args()
 
     terrain = make_terrain(args.terrain, np.random.default_rng(0))
@@ -97,9 +101,10 @@ def main() -> None:
     print(f"raw mj_step, same model (the limit):                  {best_raw:8.1f} x real time")
     print(f"ratio fly / raw: {best_fly / best_raw:.3f}   target >= 100x real time: "
           f"{'met' if best_fly >= 100 else 'NOT met'}")
-    logged, bare = logging_overhead(args.mission_steps, args.rounds)
+    logged, bare = logging_overhead(args.mission_steps, args.rounds, args.planner)
     overhead = logged / bare - 1.0
-    print(f"bopomdp fly, {args.mission_steps} steps: {bare:.2f} s with --rerun off, "
+    print(f"bopomdp fly --planner {args.planner}, {args.mission_steps} steps: {bare:.2f} s with "
+          f"--rerun off, "
           f"{logged:.2f} s writing flight.rrd: logging costs {overhead * 100:.1f}% "
           f"(target <= 10%: {'met' if overhead <= 0.10 else 'NOT met'})")
 

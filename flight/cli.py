@@ -232,7 +232,6 @@ def _fly(args: argparse.Namespace) -> int:
         MissionConfig,
         build_planner,
         check_altitude,
-        evaluate,
         mission_streams,
         planner_index,
         run_mission,
@@ -278,9 +277,7 @@ def _fly(args: argparse.Namespace) -> int:
 
     def progress(rec) -> None:
         sim_time_s[0] = float(rec.samples.info.get("sim_time", sim_time_s[0]))
-        if mviz.recorder.enabled:
-            metrics = evaluate(rec.belief, terrain, config)
-            mviz.on_step(rec, {k: metrics[k] for k in ("rmse", "wrmse", "mnll")})
+        mviz.on_step(rec)
         if not args.quiet:
             print(f"step {rec.step:3d}/{config.steps}: reward {rec.reward:8.3f}, accumulated "
                   f"{rec.accumulated:9.3f}, planning {rec.planning_time_s:6.2f} s, "

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.gp import PosteriorCache
+from planner.metrics import mnll, rmse, wrmse
 from twin.models.terrain_gen import grid_mesh
 
 MODES = ("file", "spawn", "connect", "off")
@@ -106,6 +108,10 @@ class FlightRecorder:
         self.altitude = float(altitude)
         self._rec = None
         self._path_xyz: list[np.ndarray] = []
+        self._bodies: set[str] = set()
+        self._grid: tuple | None = None  # points, truth, true gradient, PosteriorCache
+        self._belief_faces_logged = False
+        self._current_step: int | None = None
         if config.mode == "off":
             return
         import rerun as rr
@@ -126,6 +132,7 @@ class FlightRecorder:
         return self._rec is not None
 
     def _step(self, step: int) -> None:
+        self._current_step = int(step)
         self._rec.set_time("step", sequence=int(step))
 
     def _time(self, sim_time: float) -> None:
@@ -144,49 +151,80 @@ class FlightRecorder:
                                                  triangle_indices=faces,
                                                  vertex_colors=colours), static=True)
 
-    def belief(self, step: int, terrain, gp) -> None:
-        """The belief mean as a surface coloured by std; std and |error| as images."""
+    def belief(self, step: int, terrain, gp) -> dict[str, float]:
+        """The belief mean as a surface coloured by std; std and |error| as images. Returns
+        RMSE, WRMSE and MNLL (planner.metrics) on the same grid, from the same posterior, so
+        the per-step plots cost no second query."""
         if not self.enabled:
-            return
+            return {}
         rr = self._rr
         self._step(step)
         n = self.config.grid
         xs = np.linspace(*terrain.x_range, n)
         ys = np.linspace(*terrain.y_range, n)
-        gx, gy = np.meshgrid(xs, ys)
-        pts = np.column_stack([gx.ravel(), gy.ravel()])
-        post = gp.posterior(pts, grad=False)
+        if self._grid is None or self._grid[3].gp is not gp:
+            gx, gy = np.meshgrid(xs, ys)
+            pts = np.column_stack([gx.ravel(), gy.ravel()])
+            self._grid = (pts, terrain.height(pts), terrain.gradient(pts),
+                          PosteriorCache(gp, pts))
+        pts, truth, grad_truth, cache = self._grid
+        post = cache.posterior()
         mean, std = post.mean.reshape(n, n), post.std.reshape(n, n)
-        vertices, faces = grid_mesh(xs, ys, mean)
         prior_std = float(np.sqrt(gp.kernel.variance))
-        self._rec.log("world/belief", rr.Mesh3D(
-            vertex_positions=vertices, triangle_indices=faces,
-            vertex_colors=_colormap(std.ravel(), 0.0, prior_std, "viridis")))
+        colours = _colormap(std.ravel(), 0.0, prior_std, "viridis")
+        vertices = np.column_stack([pts, post.mean])
+        if not self._belief_faces_logged:
+            _, faces = grid_mesh(xs, ys, mean)
+            self._rec.log("world/belief", rr.Mesh3D(vertex_positions=vertices,
+                                                    triangle_indices=faces,
+                                                    vertex_colors=colours))
+            self._belief_faces_logged = True
+        else:  # the triangles never change: update the vertices and colours alone
+            self._rec.log("world/belief", rr.Mesh3D.from_fields(vertex_positions=vertices,
+                                                                vertex_colors=colours))
         # Images: row 0 is drawn at the top, so flip to put the smallest y at the bottom.
-        error = np.abs(mean - terrain.height(pts).reshape(n, n))
+        error = np.abs(post.mean - truth).reshape(n, n)
         self._rec.log("maps/std", rr.Image(_colormap(std[::-1], 0.0, prior_std, "viridis")))
         self._rec.log("maps/error", rr.Image(_colormap(error[::-1], 0.0, None, "magma")))
+        return {"rmse": rmse(post.mean, truth), "wrmse": wrmse(post.mean, truth, grad_truth),
+                "mnll": mnll(post.mean, post.var, truth)}
 
-    def vehicle(self, sim_time: float, est_position: np.ndarray, est_quat_wxyz: np.ndarray,
-                true_position: np.ndarray | None = None,
+    def _body(self, name: str, colour: tuple[int, int, int]) -> None:
+        """The vehicle's body under its pose entity, logged once (static): the pose moves it."""
+        if name in self._bodies:
+            return
+        rr = self._rr
+        self._rec.log(f"world/vehicle/{name}/body", rr.Boxes3D(
+            half_sizes=[[0.17, 0.17, 0.04]], colors=[[230, 230, 230]]), static=True)
+        self._rec.log(f"world/vehicle/{name}/marker",
+                      rr.Points3D([[0, 0, 0]], radii=0.05, colors=[colour]), static=True)
+        self._bodies.add(name)
+
+    def vehicle(self, sim_time: np.ndarray | float, est_position: np.ndarray,
+                est_quat_wxyz: np.ndarray, true_position: np.ndarray | None = None,
                 true_quat_wxyz: np.ndarray | None = None) -> None:
-        """Body poses on `sim_time`: estimate always, truth when the world knows it."""
+        """Body poses on `sim_time`: the estimate always, the truth when the world knows it.
+        One pose (positions (3,), quaternions (4,) w-first) or a trace of k at once
+        (sim_time (k,), positions (k, 3), quaternions (k, 4)), sent as one column batch."""
         if not self.enabled:
             return
         rr = self._rr
-        self._time(sim_time)
-        body = rr.Boxes3D(half_sizes=[[0.17, 0.17, 0.04]], colors=[[230, 230, 230]])
+        t = np.atleast_1d(np.asarray(sim_time, dtype=float))
+        step = self._current_step
         for name, pos, quat, colour in (("estimate", est_position, est_quat_wxyz, (60, 160, 255)),
                                         ("true", true_position, true_quat_wxyz, (255, 120, 40))):
             if pos is None:
                 continue
-            q = np.asarray(quat, dtype=float)
-            self._rec.log(f"world/vehicle/{name}", rr.Transform3D(
-                translation=np.asarray(pos, dtype=float),
-                quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])))
-            self._rec.log(f"world/vehicle/{name}/body", body)
-            self._rec.log(f"world/vehicle/{name}/marker",
-                          rr.Points3D([[0, 0, 0]], radii=0.05, colors=[colour]))
+            self._body(name, colour)
+            q = np.atleast_2d(np.asarray(quat, dtype=float))
+            indexes = [rr.TimeColumn("sim_time", duration=t)]
+            if step is not None:
+                indexes.append(rr.TimeColumn("step", sequence=np.full(len(t), step)))
+            self._rec.send_columns(
+                f"world/vehicle/{name}", indexes=indexes,
+                columns=rr.Transform3D.columns(
+                    translation=np.atleast_2d(np.asarray(pos, dtype=float)),
+                    quaternion=q[:, [1, 2, 3, 0]]))  # rerun wants x, y, z, w
 
     def rays(self, sim_time: float, origins: np.ndarray, hits: np.ndarray) -> None:
         """Rangefinder rays from origins (k, 3) to hits (k, 3), metres."""
@@ -303,13 +341,12 @@ class MissionViz:
     end of each action and the rays drop vertically from the mapping altitude.
     """
 
-    def __init__(self, recorder: FlightRecorder, terrain, metrics_every: int = 1) -> None:
+    def __init__(self, recorder: FlightRecorder, terrain) -> None:
         self.recorder = recorder
         self.terrain = terrain
-        self.metrics_every = max(1, int(metrics_every))
         recorder.terrain(terrain)
 
-    def on_step(self, rec, metrics: dict[str, float] | None = None) -> None:
+    def on_step(self, rec) -> None:
         r = self.recorder
         if not r.enabled:
             return
@@ -319,12 +356,8 @@ class MissionViz:
         info = rec.samples.info
         trace = info.get("trace")
         if trace is not None and len(trace["t"]):
-            for i in range(len(trace["t"])):
-                true_pos = trace.get("true_pos")
-                true_quat = trace.get("true_quat")
-                r.vehicle(trace["t"][i], trace["est_pos"][i], trace["est_quat"][i],
-                          None if true_pos is None else true_pos[i],
-                          None if true_quat is None else true_quat[i])
+            r.vehicle(trace["t"], trace["est_pos"], trace["est_quat"], trace.get("true_pos"),
+                      trace.get("true_quat"))
             flown = np.asarray(trace["est_pos"])
         else:
             end = rec.action.end
@@ -338,13 +371,10 @@ class MissionViz:
             [rec.samples.xy, np.full(len(rec.samples.z), alt)])))[ok]
         if len(hits):
             r.rays(float(rec.samples.t[ok][-1]), origins, hits)
-        if rec.belief is not None:
-            r.belief(rec.step, self.terrain, rec.belief)
+        metrics = {} if rec.belief is None else r.belief(rec.step, self.terrain, rec.belief)
         values = {"reward": rec.reward, "accumulated_reward": rec.accumulated,
                   "planning_time_s": rec.planning_time_s,
-                  "tracking_error_m": info.get("tracking_error_m")}
-        if metrics:
-            values.update(metrics)
+                  "tracking_error_m": info.get("tracking_error_m"), **metrics}
         r.scalars(rec.step, values)
 
     def close(self) -> None:

@@ -96,6 +96,9 @@ class GaussianProcess:
         self._n = 0
         self._alloc(max(int(capacity), 8))
         self._alpha: np.ndarray | None = None
+        # Bumped whenever stored rows change rather than grow (truncate, fit), so caches
+        # built on the factor's leading rows know to start again.
+        self.epoch = 0
 
     # --- storage ------------------------------------------------------------------------
     def _alloc(self, capacity: int) -> None:
@@ -211,6 +214,7 @@ class GaussianProcess:
             self._W[n:self._n, :self._n] = 0.0
             self._n = n
             self._alpha = None
+            self.epoch += 1
 
     def copy(self) -> GaussianProcess:
         """An independent copy holding the same observations (no refactorisation)."""
@@ -342,5 +346,48 @@ class GaussianProcess:
         self.noise_var = float(np.exp(best.x[-1]))
         y = self._y[: self._n].copy()
         self._n = 0
+        self.epoch += 1
         self.add(X, y)
         return FitResult(self.kernel, self.noise_var, -float(best.fun), restarts)
+
+
+class PosteriorCache:
+    """The posterior mean and variance at fixed points P (a map grid), kept current as the
+    GP grows. Since V = W k(X, P) only gains rows when observations are added (the leading
+    block of W never changes), each new block of m costs O(m n |P|) instead of a fresh
+    O(n^2 |P|) query: mean = m0 + V^T beta, var = k(P, P) - colsum(V^2).
+
+    points: (q, 2) metres. Truncating or refitting the GP (its `epoch` changes) restarts
+    the cache from scratch.
+    """
+
+    def __init__(self, gp: GaussianProcess, points: np.ndarray) -> None:
+        self.gp = gp
+        self.points = np.atleast_2d(np.asarray(points, dtype=float))
+        check_finite("points", self.points)
+        self._reset()
+
+    def _reset(self) -> None:
+        q = len(self.points)
+        self._epoch = self.gp.epoch
+        self._n = 0
+        self._K = np.zeros((0, q))  # k(X, P), rows as observations arrive
+        self._V = np.zeros((0, q))
+        self._sumsq = np.zeros(q)
+
+    def posterior(self) -> Posterior:
+        """Mean and variance at the points (grad_mean is NaN: not tracked)."""
+        gp = self.gp
+        if gp.epoch != self._epoch or gp.n < self._n:
+            self._reset()
+        n0, n = self._n, gp.n
+        if n > n0:
+            Xn = gp._X[n0:n]
+            self._K = np.vstack([self._K, gp.kernel(Xn, self.points)])
+            V_new = gp._W[n0:n, :n] @ self._K  # the new rows of W k(X, P)
+            self._V = np.vstack([self._V, V_new])
+            self._sumsq += np.einsum("ij,ij->j", V_new, V_new)
+            self._n = n
+        mean = gp.prior_mean + self._V.T @ gp.beta
+        var = np.maximum(gp.kernel.diag(self.points) - self._sumsq, 0.0)
+        return Posterior(mean, var, np.full_like(self.points, np.nan))

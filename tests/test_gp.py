@@ -255,3 +255,30 @@ def test_variance_bounds_and_monotonicity(train, extra, query, kernel_name):
     gp.add(E, np.cos(E[:, 1]))
     var2 = gp.posterior(Q).var
     assert np.all(var2 <= var1 + 1e-9)  # more data never raises the variance
+
+
+def test_posterior_cache_follows_the_gp_as_it_grows_truncates_and_refits():
+    from planner.gp import PosteriorCache
+
+    rng = np.random.default_rng(12)
+    X, y = data(rng, 64)
+    gp = GaussianProcess(RBF(1.0, 0.9), noise_var=1e-2, capacity=8)
+    grid = rng.uniform(-3, 3, (300, 2))
+    cache = PosteriorCache(gp, grid)
+
+    def check():
+        ours, ref = cache.posterior(), gp.posterior(grid, grad=False)
+        # Row-by-row sums against one product: rounding only.
+        np.testing.assert_allclose(ours.mean, ref.mean, atol=1e-10)
+        np.testing.assert_allclose(ours.var, ref.var, atol=1e-10)
+
+    check()  # the prior
+    for i in range(0, 40, 8):
+        gp.add(X[i:i + 8], y[i:i + 8])
+        check()
+    gp.truncate(16)
+    check()
+    gp.add(X[40:64], y[40:64])
+    check()
+    gp.fit(np.random.default_rng(0), restarts=0)
+    check()

@@ -97,3 +97,19 @@ def test_std_image_shrinks_where_the_drone_flew(kinematic_run):
     last = np.asarray(images[-1][0] if isinstance(images[-1][0], list) else images[-1],
                       dtype=np.uint8)
     assert last.min() < last.max()
+
+
+def test_a_twin_flight_logs_true_and_estimated_poses(tmp_path):
+    out = tmp_path / "twin"
+    assert main(["fly", "--steps", "2", "--seed", "1", "--out", str(out), "--quiet"]) == 0
+    entities = {k.lstrip("/"): v for k, v in read_entities(out / "flight.rrd").items()}
+    for name in PER_STEP + ["plots/tracking_error_m"]:
+        assert entities[name]["steps"] == {1: 1, 2: 1}, name
+    for who in ("true", "estimate"):
+        pose = entities[f"world/vehicle/{who}"]
+        # The twin's trace runs at 10 Hz over actions of about a second: several poses per
+        # step, each stamped with its step.
+        assert set(pose["steps"]) == {1, 2}
+        assert min(pose["steps"].values()) >= 5
+        assert entities[f"world/vehicle/{who}/body"]["static"]
+    assert recording_complete(out / "flight.rrd")
