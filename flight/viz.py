@@ -10,7 +10,7 @@ Entity paths (all in the ENU world frame, metres):
   world/plan               the spline about to be flown, at the mapping altitude
   world/rays               rangefinder rays of the last action, world/hits their hit points
   world/candidates         the candidate first actions, coloured by their value in the
-                           tree (blue low, yellow high); world/chosen the chosen one
+                           tree (dark low, yellow high); the chosen one thick, labelled
   maps/std, maps/error     images of the belief std and of |mean - truth| over the area
   plots/<name>             scalars: reward, accumulated_reward, rmse, wrmse, mnll,
                            planning_time_s, tracking_error_m
@@ -20,6 +20,7 @@ Timelines: `step` (mission step) for the belief, plan, candidates and scalars; `
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,19 +35,25 @@ SCALARS = ("reward", "accumulated_reward", "rmse", "wrmse", "mnll", "planning_ti
            "tracking_error_m")
 ENTITIES = ("world/terrain", "world/belief", "world/vehicle/true", "world/vehicle/estimate",
             "world/path", "world/plan", "world/rays", "world/hits", "world/candidates",
-            "world/chosen", "maps/std", "maps/error") + tuple(f"plots/{s}" for s in SCALARS)
+            "maps/std", "maps/error") + tuple(f"plots/{s}" for s in SCALARS)
+
+
+@functools.cache
+def _lut(name: str) -> np.ndarray:
+    """A matplotlib colormap as a 256 x 3 uint8 table (looked up once per name)."""
+    from matplotlib import colormaps
+
+    return (colormaps[name](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
 
 
 def _colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None,
               name: str = "viridis") -> np.ndarray:
     """RGB uint8 colours of values by a matplotlib colormap, shape (*values.shape, 3)."""
-    from matplotlib import colormaps
-
     v = np.asarray(values, dtype=float)
     lo = float(np.nanmin(v)) if lo is None else lo
     hi = float(np.nanmax(v)) if hi is None else hi
     t = np.clip((v - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(v)
-    return (colormaps[name](t)[..., :3] * 255).astype(np.uint8)
+    return _lut(name)[np.nan_to_num(t * 255).astype(np.intp)]
 
 
 @dataclass(frozen=True)
@@ -171,7 +178,8 @@ class FlightRecorder:
         post = cache.posterior()
         mean, std = post.mean.reshape(n, n), post.std.reshape(n, n)
         prior_std = float(np.sqrt(gp.kernel.variance))
-        colours = _colormap(std.ravel(), 0.0, prior_std, "viridis")
+        std_rgb = _colormap(std, 0.0, prior_std, "viridis")  # (n, n, 3)
+        colours = std_rgb.reshape(-1, 3)
         vertices = np.column_stack([pts, post.mean])
         if not self._belief_faces_logged:
             _, faces = grid_mesh(xs, ys, mean)
@@ -184,7 +192,7 @@ class FlightRecorder:
                                                                 vertex_colors=colours))
         # Images: row 0 is drawn at the top, so flip to put the smallest y at the bottom.
         error = np.abs(post.mean - truth).reshape(n, n)
-        self._rec.log("maps/std", rr.Image(_colormap(std[::-1], 0.0, prior_std, "viridis")))
+        self._rec.log("maps/std", rr.Image(std_rgb[::-1]))
         self._rec.log("maps/error", rr.Image(_colormap(error[::-1], 0.0, None, "magma")))
         return {"rmse": rmse(post.mean, truth), "wrmse": wrmse(post.mean, truth, grad_truth),
                 "mnll": mnll(post.mean, post.var, truth)}
@@ -237,8 +245,9 @@ class FlightRecorder:
         self._rec.log("world/hits", rr.Points3D(hits, colors=[[255, 230, 0]], radii=0.03))
 
     def decision(self, step: int, decision) -> None:
-        """The candidate first actions coloured by their value, the chosen one marked, and
-        the chosen spline as the plan, at the mapping altitude."""
+        """The candidate first actions coloured by their value (plasma: dark low, yellow
+        high), the chosen one marked thick and labelled, and the chosen spline as the plan,
+        at the mapping altitude."""
         if not self.enabled:
             return
         rr = self._rr
@@ -247,16 +256,14 @@ class FlightRecorder:
         z = np.full((len(u), 1), self.altitude)
         strips = [np.hstack([a.position(u), z]) for a in decision.candidates]
         values = np.asarray(decision.values, dtype=float)
-        colours = _colormap(values, name="plasma") if len(values) else None
+        chosen = [a is decision.action for a in decision.candidates]
         self._rec.log("world/candidates", rr.LineStrips3D(
-            strips, colors=colours, radii=0.01,
-            labels=[f"{a.name}: {v:.3g}" for a, v in zip(decision.candidates, values,
-                                                        strict=True)]))
-        chosen = np.hstack([decision.action.position(u), z])
-        self._rec.log("world/chosen", rr.LineStrips3D([chosen], colors=[[255, 255, 255]],
-                                                      radii=0.03))
-        self._rec.log("world/plan", rr.LineStrips3D([chosen], colors=[[0, 255, 120]],
-                                                    radii=0.02))
+            strips, colors=_colormap(values, name="plasma"),
+            radii=[0.035 if c else 0.01 for c in chosen],
+            labels=[f"{'chosen ' if c else ''}{a.name}: {v:.3g}"
+                    for a, v, c in zip(decision.candidates, values, chosen, strict=True)]))
+        plan = np.hstack([decision.action.position(u), z])
+        self._rec.log("world/plan", rr.LineStrips3D([plan], colors=[[0, 255, 120]], radii=0.02))
 
     def flown(self, step: int, positions: np.ndarray) -> None:
         """Extend the flown path by positions (k, 3), metres."""

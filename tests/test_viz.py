@@ -9,7 +9,7 @@ import pytest
 from flight.cli import main
 from flight.viz import ENTITIES, FlightRecorder, VizConfig, read_entities, recording_complete
 
-PER_STEP = ["world/belief", "world/path", "world/plan", "world/candidates", "world/chosen",
+PER_STEP = ["world/belief", "world/path", "world/plan", "world/candidates",
             "world/rays", "world/hits", "maps/std", "maps/error", "plots/reward",
             "plots/accumulated_reward", "plots/rmse", "plots/wrmse", "plots/mnll",
             "plots/planning_time_s"]
