@@ -102,8 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--stop-heartbeat-after", type=float, default=None, metavar="S",
                       help="testing: stop sending HEARTBEAT S wall seconds after arming")
     sitl.add_argument("--range-fault", default=None, metavar="KIND[@S]",
-                      help="testing: DISTANCE_SENSOR goes stuck or invalid S sim seconds "
-                           "after arming")
+                      help="testing: DISTANCE_SENSOR goes stuck, invalid or low (under the "
+                           "minimum height above ground) S sim seconds after arming")
 
     view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
     view.add_argument("run", help="a run folder (or its flight.rrd)")
@@ -169,8 +169,11 @@ def _sitl_faults(args: argparse.Namespace) -> dict:
         except ValueError:
             raise UsageError(f"--range-fault takes KIND[@SIM_S], got {args.range_fault!r}") \
                 from None
-        if kind not in ("stuck", "invalid"):
-            raise UsageError(f"--range-fault must be stuck or invalid, got {kind!r}")
+        from flight.sitl import RANGE_FAULTS
+
+        if kind not in RANGE_FAULTS:
+            raise UsageError(f"--range-fault must be one of {', '.join(RANGE_FAULTS)}, got "
+                             f"{kind!r}")
         faults["range_fault"] = kind
     return faults
 

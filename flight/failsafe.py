@@ -59,7 +59,9 @@ class FailsafeConfig:
     fence_ceiling: highest allowed setpoint, world z m (> 0).
     fence_floor: lowest allowed setpoint, world z m.
     min_height_agl: minimum rangefinder height above ground in flight, m (>= 0).
-    link_loss_s: no heartbeat or pose for this long = link lost: hold, s (> 0).
+    link_loss_s: no heartbeat or pose for this long = link lost: hold, s (> 0). It must
+        exceed the vehicle's heartbeat period (1 s for PX4 and the sitl) by more than the
+        scheduling jitter: at 1.0 s every heartbeat that came a few ms late was a link loss.
     link_loss_land_s: then land if still lost after this much more, s (>= 0).
     mission_time_s: stop planning new actions after this long, s (> 0), or None.
     stuck_count: this many identical range readings in a row while the vehicle moved more
@@ -70,7 +72,7 @@ class FailsafeConfig:
     fence_ceiling: float = 20.0
     fence_floor: float = -1.0
     min_height_agl: float = 0.3
-    link_loss_s: float = 1.0
+    link_loss_s: float = 1.5
     link_loss_land_s: float = 2.0
     mission_time_s: float | None = None
     stuck_count: int = 8

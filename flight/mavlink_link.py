@@ -429,7 +429,8 @@ def _worker_main(device: str, baud: int | None, signing_key: bytes | None, fence
             if silent > link_loss_s and not (landed_fs and lost_since is None):
                 if lost_since is None:
                     lost_since = now
-                    if last_good is not None:
+                    # Hold only a running stream: after stop_stream (landing) none restarts.
+                    if spec is not None and last_good is not None:
                         spec = {"kind": "hold", "position": last_good.position,
                                 "yaw": last_good.yaw}
                     outbox.put(("event", "link_lost_hold", now))
@@ -553,6 +554,7 @@ class MavlinkLink:
         self._ranges: list[tuple[float, int, int, int, int]] = []
         self._acks: list[dict] = []
         self._t_mission: float | None = None
+        self._low_fired = False  # the minimum-height failsafe fired (_check_height)
         self._clock = VehicleClock()
         self._stream_id = 0
         self._started_ack: dict[int, float] = {}
@@ -741,13 +743,16 @@ class MavlinkLink:
             self._check_height()
 
     def _check_height(self) -> None:
-        if not self._ranges:
+        """LowAltitude when the latest reading is valid and under failsafe.min_height_agl;
+        once only: the mission stops on it, and the hold() that follows must not be cut
+        short by the same low readings (it was, to one setpoint, before the CLI lands)."""
+        if not self._ranges or self._low_fired:
             return
         t, cur, lo, hi, q = self._ranges[-1]
         h = cur / 100.0
         if (self._t_mission is not None and t > self._t_mission and lo < cur < hi and q != 1
                 and h < self.config.failsafe.min_height_agl):
-            self._ranges.append((t, hi, lo, hi, 1))  # handled once
+            self._low_fired = True
             self._stream({"kind": "hold_here", "fallback": self._pos[-1][1]})
             raise LowAltitude(f"rangefinder read {h:.2f} m, under the minimum "
                               f"{self.config.failsafe.min_height_agl:g} m above ground")

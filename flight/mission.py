@@ -511,7 +511,10 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
         if steps_log is not None:
             steps_log.close()
     if status == "completed":
-        link.hold()
+        try:
+            link.hold()
+        except FailsafeError as exc:  # e.g. a low reading during the final hold
+            status, reason = exc.status, " ".join(str(exc).split())
     n = belief.n
     sx = np.asarray(belief.X, dtype=float).reshape(n, 2) if n else np.zeros((0, 2))
     sz = np.asarray(belief.y, dtype=float).reshape(n) if n else np.zeros(0)

@@ -65,6 +65,10 @@ MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 
 MAV_RESULT_UNSUPPORTED = 3
 OFFBOARD_LOSS_S = 1.0  # PX4's COM_OF_LOSS_T default
 OFFBOARD_ENTRY_S = 0.5  # setpoints must be this fresh to enter OFFBOARD
+# --range-fault low: the reading reported, m. Half the default minimum height above ground
+# (FailsafeConfig.min_height_agl, 0.3 m) and well inside the sensor's valid range (0.05 m up).
+LOW_RANGE_M = 0.15
+RANGE_FAULTS = ("stuck", "invalid", "low")
 
 
 @dataclass
@@ -74,7 +78,8 @@ class SitlStats:
     For the fault tests (wall times are the vehicle's time.monotonic(), s): setpoint_log
     rows (wall, x, y, z ENU m, in OFFBOARD 0/1) of every accepted setpoint; command_log
     rows (wall, command, result); heartbeat_stopped_wall: when --stop-heartbeat-after
-    silenced the heartbeat, or None."""
+    silenced the heartbeat, or None; range_fault_wall: when the first faulted
+    DISTANCE_SENSOR reading was sent (--range-fault), or None."""
 
     setpoints: int = 0
     setpoint_gaps_s: list = field(default_factory=list)
@@ -85,6 +90,7 @@ class SitlStats:
     setpoint_log: list = field(default_factory=list)
     command_log: list = field(default_factory=list)
     heartbeat_stopped_wall: float | None = None
+    range_fault_wall: float | None = None
 
     def summary(self) -> dict:
         gaps = np.array(self.setpoint_gaps_s) if self.setpoint_gaps_s else np.zeros(1)
@@ -93,7 +99,8 @@ class SitlStats:
                     bad_frames=self.bad_frames, messages=self.messages,
                     commands=self.commands, failsafes=self.failsafes,
                     setpoint_log=self.setpoint_log, command_log=self.command_log,
-                    heartbeat_stopped_wall=self.heartbeat_stopped_wall)
+                    heartbeat_stopped_wall=self.heartbeat_stopped_wall,
+                    range_fault_wall=self.range_fault_wall)
 
 
 def _one_row(p: np.ndarray, v: np.ndarray, a: np.ndarray, yaw: float) -> Reference:
@@ -112,8 +119,9 @@ class SitlVehicle:
                  range_fault: str | None = None, range_fault_start: float = 0.0) -> None:
         """Fault options for tests: heartbeat_stop_s, stop sending HEARTBEAT this many wall
         seconds after arming (telemetry goes on); range_fault "stuck" (the last valid
-        reading, repeated) or "invalid" (signal_quality 1) from range_fault_start sim s after
-        arming."""
+        reading, repeated), "invalid" (signal_quality 1) or "low" (a valid LOW_RANGE_M
+        reading, under the minimum height above ground: an obstacle just below) from
+        range_fault_start sim s after arming."""
         from flight.twin_link import make_twin_link
 
         if not speed > 0:
@@ -140,11 +148,13 @@ class SitlVehicle:
         self.failsafe_wall: float | None = None
         self.wall0: float | None = None
         self.stats = SitlStats()
-        if range_fault not in (None, "stuck", "invalid"):
-            raise ValueError(f"range fault must be stuck or invalid, got {range_fault!r}")
-        self.range_fault = range_fault  # tests: "stuck" or "invalid"
+        if range_fault is not None and range_fault not in RANGE_FAULTS:
+            raise ValueError(f"range fault must be one of {', '.join(RANGE_FAULTS)}, got "
+                             f"{range_fault!r}")
+        self.range_fault = range_fault  # tests: one of RANGE_FAULTS
         self.range_fault_start = float(range_fault_start)
         self.heartbeat_stop_s = heartbeat_stop_s
+        self.range_fault_wall: float | None = None
         self.armed_wall: float | None = None
         self.armed_sim: float | None = None
         self._last_cm = 0
@@ -371,16 +381,24 @@ class SitlVehicle:
         self.mav.attitude_send(boot_ms, roll, pitch, yaw, float(g[0]), float(-g[1]),
                                float(-g[2]))
         cm, quality = self._range_cm()
+        if self.range_fault_wall is None and self._fault_active():
+            self.stats.range_fault_wall = self.range_fault_wall = time.monotonic()
         self.mav.distance_sensor_send(boot_ms, self._min_cm, self._max_cm, cm, 0, 0,
                                       MAV_SENSOR_ROTATION_PITCH_270, 0, signal_quality=quality)
+
+    def _fault_active(self) -> bool:
+        return (self.range_fault is not None and self.armed_sim is not None
+                and self.sim_time - self.armed_sim >= self.range_fault_start)
 
     def _range_cm(self) -> tuple[int, int]:
         """(current_distance cm, signal_quality): 100 for a valid reading, 1 (invalid) with
         current = max when the sensor model gave none."""
-        fault = (self.range_fault if self.armed_sim is not None
-                 and self.sim_time - self.armed_sim >= self.range_fault_start else None)
+        fault = self.range_fault if self._fault_active() else None
         if fault == "stuck":
             return self._last_cm or self._min_cm + 10, 100
+        if fault == "low":
+            cm = int(round(LOW_RANGE_M * 100))
+            return min(max(cm, self._min_cm + 1), self._max_cm - 1), 100
         sim = self.link.sim
         mujoco.mj_kinematics(sim.model, sim.data)
         dists = sim.cast_rays(self.link.rays)

@@ -188,3 +188,46 @@ def test_time_limit_holds_and_stops_cleanly(tmp_path, capsys):
     assert summary["status"] == "time_limit" and summary["steps_flown"] == 0
     assert summary["stop_reason"].startswith("mission time limit 1e-09 s reached")
     assert "stopped: mission time limit" in capsys.readouterr().out
+
+
+
+HOLD_TOL_M = 1e-6  # the hold is one ENU point re-sent as the same float32 NED fields, so
+# in practice bit-equal; 1 um only forgives float noise, far below one 30 Hz step of a
+# flown spline (>= 0.02 m even at its 2 m/s^2 ramp-up, at 5x)
+
+
+def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys):
+    # From 10 sim s after arming (~2 s wall at 5x) the rangefinder reads 0.15 m, under the
+    # 0.3 m minimum height: take-off, the 1 s hold and the first actions fly clean.
+    with _sitl(tmp_path, "--range-fault", "low@10") as (link, stats_path):
+        rc, summary = _fly(tmp_path, link, 40)  # 40 actions take ~15 s: cut short at ~2 s
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == EXIT_FAILSAFE
+    assert len(err) == 1 and "failsafe low_altitude" in err[0]
+    assert summary["status"] == "low_altitude" and 0 < summary["steps_flown"] < 40
+    assert "under the minimum" in summary["stop_reason"]
+    s = json.loads(stats_path.read_text())
+    t_fault = s["range_fault_wall"]  # the first low reading left the vehicle
+    assert t_fault is not None
+    lands = [c for c in s["command_log"] if c[1] == 21]  # MAV_CMD_NAV_LAND
+    assert len(lands) == 1 and lands[0][2] == 0 and lands[0][0] > t_fault  # accepted
+    t_land = lands[0][0]
+    assert s["failsafes"] == []  # the GCS landed it, not the vehicle's offboard-loss failsafe
+    sp = np.array(s["setpoint_log"])  # (wall, x, y, z, offboard)
+    before = sp[(sp[:, 0] > t_fault - 0.5) & (sp[:, 0] < t_fault)]
+    assert np.ptp(before[:, 1:3], axis=0).max() > 0.2  # it was flying actions (~2 m/s wall)
+    after = sp[(sp[:, 0] > t_fault) & (sp[:, 0] < t_land)]
+    hold_p = after[-1, 1:4]  # the last setpoint before the landing: the hold point
+    at_hold = np.abs(after[:, 1:4] - hold_p).max(axis=1) <= HOLD_TOL_M
+    first = int(np.argmax(at_hold))
+    # Held at once: the link reacts to the first low reading it sees (25 Hz vehicle time,
+    # i.e. every 8 ms wall) at its next 20 ms wait, and the worker's next 30 Hz setpoint is
+    # the hold; measured ~25 ms, SLACK_S for a loaded machine.
+    assert after[first, 0] - t_fault < SLACK_S
+    assert np.all(at_hold[first:])  # ...and from then on one point until NAV_LAND
+    # The mission's hold() lasts hold_time (1 vehicle s = 0.2 s wall at 5x) before the CLI
+    # lands: at 30 Hz that is ~6 setpoints; 3 leaves room for scheduling.
+    assert len(after) - first >= 3
+    assert abs(hold_p[2] - before[-1, 3]) <= HOLD_TOL_M  # no climb, no descent: same height
+    # Then no setpoint at all (a landing vehicle gets none); 50 ms for frames in flight.
+    assert not np.any(sp[:, 0] > t_land + 0.05)
