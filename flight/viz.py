@@ -16,18 +16,23 @@ Entity paths (all in the ENU world frame, metres):
                            planning_time_s, tracking_error_m
 Timelines: `step` (mission step) for the belief, plan, candidates and scalars; `sim_time`
 (seconds) for poses and rays.
+
+The rerun SDK runs in a child process (FlightRecorder): the flight's thread only computes
+the belief posterior and metrics and queues plain arrays.
 """
 
 from __future__ import annotations
 
 import functools
+import os
+import sys
+import time
+import types
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from planner.gp import PosteriorCache
-from planner.metrics import mnll, rmse, wrmse
 from twin.models.terrain_gen import grid_mesh
 
 MODES = ("file", "spawn", "connect", "off")
@@ -103,30 +108,26 @@ def blueprint():
     )
 
 
-class FlightRecorder:
-    """Writes (or streams) one mission's recording; every method is a no-op when off.
+class RecorderError(OSError):
+    """The rerun recorder's process failed (could not start, died, or did not finish); an
+    OSError so the CLI reports it as its usual one-line error."""
 
-    altitude: the mapping altitude in metres (where plans and candidates are drawn).
-    """
 
-    def __init__(self, config: VizConfig, altitude: float = 0.0,
-                 recording_id: str | None = None) -> None:
-        self.config = config
-        self.altitude = float(altitude)
-        self._rec = None
-        self._path_xyz: list[np.ndarray] = []
-        self._bodies: set[str] = set()
-        self._grid: tuple | None = None  # points, truth, true gradient, PosteriorCache
-        self._belief_faces_logged = False
-        self._current_step: int | None = None
-        if config.mode == "off":
-            return
+class _Logger:
+    """The rerun side of a FlightRecorder, run in its child process: colormaps, Arrow
+    conversion and every rr call. Its methods take the arrays the parent sends, in order."""
+
+    def __init__(self, config: VizConfig, altitude: float, recording_id: str | None) -> None:
         import rerun as rr
 
         self._rr = rr
+        self.altitude = altitude
+        self._path_xyz: list[np.ndarray] = []
+        self._bodies: set[str] = set()
+        self._belief_faces_logged = False
+        self._current_step: int | None = None
         rec = rr.RecordingStream("bopomdp", recording_id=recording_id)
         if config.mode == "file":
-            Path(config.path).parent.mkdir(parents=True, exist_ok=True)
             rec.save(str(config.path), default_blueprint=blueprint())
         elif config.mode == "spawn":
             rec.spawn(default_blueprint=blueprint())
@@ -134,55 +135,25 @@ class FlightRecorder:
             rec.connect_grpc(config.url, default_blueprint=blueprint())
         self._rec = rec
 
-    @property
-    def enabled(self) -> bool:
-        return self._rec is not None
-
     def _step(self, step: int) -> None:
         self._current_step = int(step)
         self._rec.set_time("step", sequence=int(step))
 
-    def _time(self, sim_time: float) -> None:
-        self._rec.set_time("sim_time", duration=float(sim_time))
+    def terrain(self, xs: np.ndarray, ys: np.ndarray, heights: np.ndarray) -> None:
+        vertices, faces = grid_mesh(xs, ys, heights)
+        colours = _colormap(heights.ravel(), name="terrain")
+        self._rec.log("world/terrain", self._rr.Mesh3D(vertex_positions=vertices,
+                                                       triangle_indices=faces,
+                                                       vertex_colors=colours), static=True)
 
-    # --- what is logged ------------------------------------------------------------------
-    def terrain(self, terrain) -> None:
-        """Ground truth as a static grey-brown mesh."""
-        if not self.enabled:
-            return
-        rr = self._rr
-        xs, ys = terrain.node_xy()
-        vertices, faces = grid_mesh(xs, ys, terrain.heights)
-        colours = _colormap(terrain.heights.ravel(), name="terrain")
-        self._rec.log("world/terrain", rr.Mesh3D(vertex_positions=vertices,
-                                                 triangle_indices=faces,
-                                                 vertex_colors=colours), static=True)
-
-    def belief(self, step: int, terrain, gp) -> dict[str, float]:
-        """The belief mean as a surface coloured by std; std and |error| as images. Returns
-        RMSE, WRMSE and MNLL (planner.metrics) on the same grid, from the same posterior, so
-        the per-step plots cost no second query."""
-        if not self.enabled:
-            return {}
+    def belief(self, step: int, xs: np.ndarray, ys: np.ndarray, vertices: np.ndarray,
+               std: np.ndarray, error: np.ndarray, prior_std: float) -> None:
         rr = self._rr
         self._step(step)
-        n = self.config.grid
-        xs = np.linspace(*terrain.x_range, n)
-        ys = np.linspace(*terrain.y_range, n)
-        if self._grid is None or self._grid[3].gp is not gp:
-            gx, gy = np.meshgrid(xs, ys)
-            pts = np.column_stack([gx.ravel(), gy.ravel()])
-            self._grid = (pts, terrain.height(pts), terrain.gradient(pts),
-                          PosteriorCache(gp, pts))
-        pts, truth, grad_truth, cache = self._grid
-        post = cache.posterior()
-        mean, std = post.mean.reshape(n, n), post.std.reshape(n, n)
-        prior_std = float(np.sqrt(gp.kernel.variance))
         std_rgb = _colormap(std, 0.0, prior_std, "viridis")  # (n, n, 3)
         colours = std_rgb.reshape(-1, 3)
-        vertices = np.column_stack([pts, post.mean])
         if not self._belief_faces_logged:
-            _, faces = grid_mesh(xs, ys, mean)
+            _, faces = grid_mesh(xs, ys, std)
             self._rec.log("world/belief", rr.Mesh3D(vertex_positions=vertices,
                                                     triangle_indices=faces,
                                                     vertex_colors=colours))
@@ -191,11 +162,8 @@ class FlightRecorder:
             self._rec.log("world/belief", rr.Mesh3D.from_fields(vertex_positions=vertices,
                                                                 vertex_colors=colours))
         # Images: row 0 is drawn at the top, so flip to put the smallest y at the bottom.
-        error = np.abs(post.mean - truth).reshape(n, n)
         self._rec.log("maps/std", rr.Image(std_rgb[::-1]))
         self._rec.log("maps/error", rr.Image(_colormap(error[::-1], 0.0, None, "magma")))
-        return {"rmse": rmse(post.mean, truth), "wrmse": wrmse(post.mean, truth, grad_truth),
-                "mnll": mnll(post.mean, post.var, truth)}
 
     def _body(self, name: str, colour: tuple[int, int, int]) -> None:
         """The vehicle's body under its pose entity, logged once (static): the pose moves it."""
@@ -208,6 +176,263 @@ class FlightRecorder:
                       rr.Points3D([[0, 0, 0]], radii=0.05, colors=[colour]), static=True)
         self._bodies.add(name)
 
+    def vehicle(self, t: np.ndarray, poses: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
+        rr = self._rr
+        colours = {"estimate": (60, 160, 255), "true": (255, 120, 40)}
+        for name, pos, quat in poses:
+            self._body(name, colours[name])
+            indexes = [rr.TimeColumn("sim_time", duration=t)]
+            if self._current_step is not None:
+                indexes.append(rr.TimeColumn("step",
+                                             sequence=np.full(len(t), self._current_step)))
+            self._rec.send_columns(
+                f"world/vehicle/{name}", indexes=indexes,
+                columns=rr.Transform3D.columns(translation=pos,
+                                               quaternion=quat[:, [1, 2, 3, 0]]))  # x, y, z, w
+
+    def rays(self, sim_time: float, origins: np.ndarray, hits: np.ndarray) -> None:
+        rr = self._rr
+        self._rec.set_time("sim_time", duration=sim_time)
+        segs = np.stack([origins, hits], axis=1)
+        self._rec.log("world/rays", rr.LineStrips3D(segs, colors=[[255, 60, 60]], radii=0.005))
+        self._rec.log("world/hits", rr.Points3D(hits, colors=[[255, 230, 0]], radii=0.03))
+
+    def decision(self, step: int, strips: np.ndarray, values: np.ndarray, chosen: list[bool],
+                 names: list[str], plan: np.ndarray) -> None:
+        rr = self._rr
+        self._step(step)
+        self._rec.log("world/candidates", rr.LineStrips3D(
+            list(strips), colors=_colormap(values, name="plasma"),
+            radii=[0.035 if c else 0.01 for c in chosen],
+            labels=[f"{'chosen ' if c else ''}{a}: {v:.3g}"
+                    for a, v, c in zip(names, values, chosen, strict=True)]))
+        self._rec.log("world/plan", rr.LineStrips3D([plan], colors=[[0, 255, 120]], radii=0.02))
+
+    def flown(self, step: int, positions: np.ndarray) -> None:
+        self._step(step)
+        self._path_xyz.append(positions)
+        self._rec.log("world/path", self._rr.LineStrips3D([np.vstack(self._path_xyz)],
+                                                          colors=[[20, 20, 20]], radii=0.015))
+
+    def scalars(self, step: int, values: list[tuple[str, float]]) -> None:
+        self._step(step)
+        for name, value in values:
+            self._rec.log(f"plots/{name}", self._rr.Scalars([value]))
+
+    def close(self) -> None:
+        self._rec.flush()
+        self._rec.disconnect()
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _recorder_process(config: VizConfig, altitude: float, recording_id: str | None,
+                      inbox, status) -> None:
+    """The child process: start the recording, report ("ready" or "error", text) on `status`,
+    then log every (method, args) message from `inbox` until None, the parent's end of the
+    pipe closing (the parent is gone: a crash) or SIGTERM; then finish the recording, so the
+    file is complete in every case."""
+    import signal
+
+    def report(kind: str, text: str) -> None:
+        try:
+            status.send((kind, text))
+        except OSError:  # the parent is gone: log what it sent all the same
+            pass
+
+    stop = []
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    try:
+        logger = _Logger(config, altitude, recording_id)
+    except Exception as exc:
+        report("error", f"cannot start the rerun recording ({config.mode}): {_one_line(exc)}")
+        raise SystemExit(1) from None
+    report("ready", "")
+    failed = False
+    try:
+        while not stop:
+            if not inbox.poll(0.25):
+                continue
+            try:
+                message = inbox.recv()
+            except (EOFError, OSError):  # the parent is gone
+                break
+            if message is None:
+                break
+            name, args = message
+            try:
+                getattr(logger, name)(*args)
+            except Exception as exc:  # report the first, keep the rest of the recording
+                if not failed:
+                    report("error", f"rerun recorder: {name}: {_one_line(exc)}")
+                    failed = True
+    finally:
+        logger.close()
+    report("done", "")
+    os._exit(0)  # the file is complete: skip the interpreter's slow teardown
+
+
+class FlightRecorder:
+    """Writes (or streams) one mission's recording; every method is a no-op when off.
+
+    altitude: the mapping altitude in metres (where plans and candidates are drawn).
+
+    The rerun work (colormaps, Arrow conversion, rr calls) runs in a child process (spawn):
+    each method computes what needs the caller's objects (the belief posterior and its
+    metrics, the candidates' splines) and queues plain arrays; a thread sends them down a
+    pipe, off the caller's thread. A child that cannot start reports it; the error is raised
+    (RecorderError, one line) by the next call or by close(). close() waits for the child, so
+    a file is complete when it returns; if this process dies instead, the child sees its
+    pipe close and still finishes the file.
+    """
+
+    CLOSE_TIMEOUT_S = 60.0
+
+    def __init__(self, config: VizConfig, altitude: float = 0.0,
+                 recording_id: str | None = None) -> None:
+        self.config = config
+        self.altitude = float(altitude)
+        self._proc = None
+        self._grid: tuple | None = None  # points, truth, true gradient, PosteriorCache
+        if config.mode == "off":
+            return
+        if config.mode == "file":  # the usual failures, at once and in this process
+            path = Path(config.path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "ab"):
+                pass
+        import multiprocessing as mp
+        import queue
+        import threading
+
+        ctx = mp.get_context("spawn")
+        inbox, self._pipe = ctx.Pipe(duplex=False)
+        self._status, status_end = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=_recorder_process, name="rerun-recorder", daemon=True,
+                                 args=(config, self.altitude, recording_id, inbox, status_end))
+        # The child needs this module alone: hide __main__ so spawn does not re-run the
+        # caller's script in it (slow, and fatal to a script without a __main__ guard).
+        main = sys.modules["__main__"]
+        sys.modules["__main__"] = types.ModuleType("__main__")
+        try:
+            self._proc.start()
+        finally:
+            sys.modules["__main__"] = main
+        inbox.close()  # the child holds the only reading end: it sees EOF if we die
+        status_end.close()
+        self._ready = self._done = False
+        self._error: str | None = None
+        self._next_poll = 0.0
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._sender = threading.Thread(target=self._send_all, name="rerun-recorder-send",
+                                        daemon=True)
+        self._sender.start()
+
+    @property
+    def enabled(self) -> bool:
+        return self._proc is not None
+
+    def _send_all(self) -> None:
+        """The sender thread: pickle and write each queued message to the child, in order."""
+        while True:
+            message = self._outbox.get()
+            try:
+                self._pipe.send(message)
+            except OSError:  # the child is gone; _check says why
+                return
+            if message is None:
+                return
+
+    def _poll_status(self) -> None:
+        try:
+            while self._status.poll():
+                kind, text = self._status.recv()
+                if kind == "ready":
+                    self._ready = True
+                elif kind == "done":
+                    self._done = True
+                elif self._error is None:
+                    self._error = text
+        except (EOFError, OSError):  # the child has exited
+            self._done = True
+            if not self._ready and self._error is None:
+                self._error = "the rerun recorder process ended before it started recording"
+
+    def _send(self, name: str, *args) -> None:
+        """Queue one call for the child, after raising any error it has reported."""
+        now = time.monotonic()
+        if now >= self._next_poll:  # a few times a second is soon enough
+            self._next_poll = now + 0.1
+            self._poll_status()
+        if self._error is not None:
+            self._fail()
+        self._outbox.put((name, args))
+
+    def _fail(self) -> None:
+        error, self._error = self._error, None
+        self._shutdown(timeout=5.0)
+        self._status.close()
+        raise RecorderError(error)
+
+    def _shutdown(self, timeout: float) -> bool:
+        """Send the sentinel and wait for the child; False if it had to be stopped."""
+        proc, self._proc = self._proc, None
+        self._outbox.put(None)
+        deadline = time.monotonic() + timeout
+        self._sender.join(timeout)
+        while not self._done and self._status.poll(max(deadline - time.monotonic(), 0.0)):
+            self._poll_status()  # "done" once the file is complete; EOF if the child died
+        proc.join(max(deadline - time.monotonic(), 1.0))
+        finished = not proc.is_alive()
+        if not finished:
+            proc.terminate()  # the child finishes the recording on SIGTERM
+            proc.join(10.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+        self._pipe.close()
+        return finished
+
+    # --- what is logged ------------------------------------------------------------------
+    def terrain(self, terrain) -> None:
+        """Ground truth as a static grey-brown mesh."""
+        if not self.enabled:
+            return
+        xs, ys = terrain.node_xy()
+        self._send("terrain", np.array(xs, dtype=float), np.array(ys, dtype=float),
+                   np.array(terrain.heights, dtype=float))
+
+    def belief(self, step: int, terrain, gp) -> dict[str, float]:
+        """The belief mean as a surface coloured by std; std and |error| as images. Returns
+        RMSE, WRMSE and MNLL (planner.metrics) on the same grid, from the same posterior, so
+        the per-step plots cost no second query. The posterior and the metrics are computed
+        here (the GP lives here); the drawing is the child's."""
+        if not self.enabled:
+            return {}
+        from planner.gp import PosteriorCache
+        from planner.metrics import mnll, rmse, wrmse
+
+        n = self.config.grid
+        xs = np.linspace(*terrain.x_range, n)
+        ys = np.linspace(*terrain.y_range, n)
+        if self._grid is None or self._grid[3].gp is not gp:
+            gx, gy = np.meshgrid(xs, ys)
+            pts = np.column_stack([gx.ravel(), gy.ravel()])
+            self._grid = (pts, terrain.height(pts), terrain.gradient(pts),
+                          PosteriorCache(gp, pts))
+        pts, truth, grad_truth, cache = self._grid
+        post = cache.posterior()
+        mean = np.array(post.mean, dtype=float)
+        error = np.abs(mean - truth).reshape(n, n)
+        self._send("belief", int(step), xs, ys, np.column_stack([pts, mean]),
+                   np.array(post.std, dtype=float).reshape(n, n), error,
+                   float(np.sqrt(gp.kernel.variance)))
+        return {"rmse": rmse(post.mean, truth), "wrmse": wrmse(post.mean, truth, grad_truth),
+                "mnll": mnll(post.mean, post.var, truth)}
+
     def vehicle(self, sim_time: np.ndarray | float, est_position: np.ndarray,
                 est_quat_wxyz: np.ndarray, true_position: np.ndarray | None = None,
                 true_quat_wxyz: np.ndarray | None = None) -> None:
@@ -216,33 +441,20 @@ class FlightRecorder:
         (sim_time (k,), positions (k, 3), quaternions (k, 4)), sent as one column batch."""
         if not self.enabled:
             return
-        rr = self._rr
-        t = np.atleast_1d(np.asarray(sim_time, dtype=float))
-        step = self._current_step
-        for name, pos, quat, colour in (("estimate", est_position, est_quat_wxyz, (60, 160, 255)),
-                                        ("true", true_position, true_quat_wxyz, (255, 120, 40))):
-            if pos is None:
-                continue
-            self._body(name, colour)
-            q = np.atleast_2d(np.asarray(quat, dtype=float))
-            indexes = [rr.TimeColumn("sim_time", duration=t)]
-            if step is not None:
-                indexes.append(rr.TimeColumn("step", sequence=np.full(len(t), step)))
-            self._rec.send_columns(
-                f"world/vehicle/{name}", indexes=indexes,
-                columns=rr.Transform3D.columns(
-                    translation=np.atleast_2d(np.asarray(pos, dtype=float)),
-                    quaternion=q[:, [1, 2, 3, 0]]))  # rerun wants x, y, z, w
+        t = np.array(np.atleast_1d(sim_time), dtype=float)
+        poses = [(name, np.array(np.atleast_2d(pos), dtype=float),
+                  np.array(np.atleast_2d(quat), dtype=float))
+                 for name, pos, quat in (("estimate", est_position, est_quat_wxyz),
+                                         ("true", true_position, true_quat_wxyz))
+                 if pos is not None]
+        self._send("vehicle", t, poses)
 
     def rays(self, sim_time: float, origins: np.ndarray, hits: np.ndarray) -> None:
         """Rangefinder rays from origins (k, 3) to hits (k, 3), metres."""
         if not self.enabled or len(origins) == 0:
             return
-        rr = self._rr
-        self._time(sim_time)
-        segs = np.stack([origins, hits], axis=1)
-        self._rec.log("world/rays", rr.LineStrips3D(segs, colors=[[255, 60, 60]], radii=0.005))
-        self._rec.log("world/hits", rr.Points3D(hits, colors=[[255, 230, 0]], radii=0.03))
+        self._send("rays", float(sim_time), np.array(origins, dtype=float),
+                   np.array(hits, dtype=float))
 
     def decision(self, step: int, decision) -> None:
         """The candidate first actions coloured by their value (plasma: dark low, yellow
@@ -250,47 +462,47 @@ class FlightRecorder:
         at the mapping altitude."""
         if not self.enabled:
             return
-        rr = self._rr
-        self._step(step)
         u = np.linspace(0.0, 1.0, 25)
         z = np.full((len(u), 1), self.altitude)
-        strips = [np.hstack([a.position(u), z]) for a in decision.candidates]
-        values = np.asarray(decision.values, dtype=float)
-        chosen = [a is decision.action for a in decision.candidates]
-        self._rec.log("world/candidates", rr.LineStrips3D(
-            strips, colors=_colormap(values, name="plasma"),
-            radii=[0.035 if c else 0.01 for c in chosen],
-            labels=[f"{'chosen ' if c else ''}{a.name}: {v:.3g}"
-                    for a, v, c in zip(decision.candidates, values, chosen, strict=True)]))
-        plan = np.hstack([decision.action.position(u), z])
-        self._rec.log("world/plan", rr.LineStrips3D([plan], colors=[[0, 255, 120]], radii=0.02))
+        strips = np.array([np.hstack([a.position(u), z]) for a in decision.candidates],
+                          dtype=float).reshape(-1, len(u), 3)
+        self._send("decision", int(step), strips, np.array(decision.values, dtype=float),
+                   [a is decision.action for a in decision.candidates],
+                   [str(a.name) for a in decision.candidates],
+                   np.hstack([decision.action.position(u), z]).astype(float))
 
     def flown(self, step: int, positions: np.ndarray) -> None:
         """Extend the flown path by positions (k, 3), metres."""
         if not self.enabled or len(positions) == 0:
             return
-        rr = self._rr
-        self._step(step)
-        self._path_xyz.append(np.asarray(positions, dtype=float))
-        self._rec.log("world/path", rr.LineStrips3D([np.vstack(self._path_xyz)],
-                                                    colors=[[20, 20, 20]], radii=0.015))
+        self._send("flown", int(step), np.array(positions, dtype=float))
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         """One point per named scalar on the `step` timeline (non-finite values skipped)."""
         if not self.enabled:
             return
-        rr = self._rr
-        self._step(step)
-        for name, value in values.items():
-            if value is not None and np.isfinite(value):
-                self._rec.log(f"plots/{name}", rr.Scalars([float(value)]))
+        self._send("scalars", int(step), [(str(name), float(value))
+                                          for name, value in values.items()
+                                          if value is not None and np.isfinite(value)])
 
     def close(self) -> None:
-        """Finish the recording (a file is only complete after this)."""
-        if self._rec is not None:
-            self._rec.flush()
-            self._rec.disconnect()
-            self._rec = None
+        """Finish the recording: wait for the child to log everything queued and close the
+        file (complete when this returns). Raises RecorderError for what the child reported
+        or if it did not finish within CLOSE_TIMEOUT_S."""
+        if self._proc is None:
+            return
+        proc = self._proc
+        finished = self._shutdown(self.CLOSE_TIMEOUT_S)
+        self._poll_status()
+        self._status.close()
+        if self._error is not None:
+            raise RecorderError(self._error)
+        if not finished:
+            raise RecorderError(f"the rerun recorder did not finish within "
+                                f"{self.CLOSE_TIMEOUT_S:.0f} s; it was stopped")
+        if proc.exitcode != 0:
+            raise RecorderError(f"the rerun recorder process failed (exit code "
+                                f"{proc.exitcode})")
 
 
 def recording_complete(path: Path) -> bool:

@@ -368,12 +368,19 @@ class PosteriorCache:
         self._reset()
 
     def _reset(self) -> None:
-        q = len(self.points)
         self._epoch = self.gp.epoch
         self._n = 0
-        self._K = np.zeros((0, q))  # k(X, P), rows as observations arrive
-        self._V = np.zeros((0, q))
-        self._sumsq = np.zeros(q)
+        self._K = np.zeros((0, len(self.points)))  # k(X, P): rows filled as data arrive
+        self._V = np.zeros((0, len(self.points)))  # W k(X, P), the same rows
+        self._sumsq = np.zeros(len(self.points))
+
+    def _grow(self, n: int) -> None:
+        """Room for n rows, doubling, so a mission's steps cost no repeated copies."""
+        if n > len(self._K):
+            cap = max(n, 2 * len(self._K), 64)
+            K, V = np.zeros((cap, len(self.points))), np.zeros((cap, len(self.points)))
+            K[: self._n], V[: self._n] = self._K[: self._n], self._V[: self._n]
+            self._K, self._V = K, V
 
     def posterior(self) -> Posterior:
         """Mean and variance at the points (grad_mean is NaN: not tracked)."""
@@ -382,12 +389,12 @@ class PosteriorCache:
             self._reset()
         n0, n = self._n, gp.n
         if n > n0:
-            Xn = gp._X[n0:n]
-            self._K = np.vstack([self._K, gp.kernel(Xn, self.points)])
-            V_new = gp._W[n0:n, :n] @ self._K  # the new rows of W k(X, P)
-            self._V = np.vstack([self._V, V_new])
+            self._grow(n)
+            self._K[n0:n] = gp.kernel(gp._X[n0:n], self.points)
+            V_new = gp._W[n0:n, :n] @ self._K[:n]  # the new rows of W k(X, P)
+            self._V[n0:n] = V_new
             self._sumsq += np.einsum("ij,ij->j", V_new, V_new)
             self._n = n
-        mean = gp.prior_mean + self._V.T @ gp.beta
+        mean = gp.prior_mean + self._V[:n].T @ gp.beta
         var = np.maximum(gp.kernel.diag(self.points) - self._sumsq, 0.0)
         return Posterior(mean, var, np.full_like(self.points, np.nan))

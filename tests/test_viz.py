@@ -2,12 +2,21 @@
 
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from flight.cli import main
-from flight.viz import ENTITIES, FlightRecorder, VizConfig, read_entities, recording_complete
+from flight.viz import (
+    ENTITIES,
+    FlightRecorder,
+    RecorderError,
+    VizConfig,
+    read_entities,
+    recording_complete,
+)
 
 PER_STEP = ["world/belief", "world/path", "world/plan", "world/candidates",
             "world/rays", "world/hits", "maps/std", "maps/error", "plots/reward",
@@ -113,3 +122,47 @@ def test_a_twin_flight_logs_true_and_estimated_poses(tmp_path):
         assert min(pose["steps"].values()) >= 5
         assert entities[f"world/vehicle/{who}/body"]["static"]
     assert recording_complete(out / "flight.rrd")
+
+
+CRASH = """
+import os, sys, time
+from flight.viz import FlightRecorder, VizConfig
+rec = FlightRecorder(VizConfig("file", path=sys.argv[1]))
+for step in range(1, 6):
+    rec.scalars(step, {"reward": float(step)})
+time.sleep(0.5)  # the steps reach the recorder's process; then a crash, no close()
+os._exit(1)
+"""
+
+
+def test_a_crashed_flight_still_leaves_a_complete_recording(tmp_path):
+    # A script without a __main__ guard, too: the recorder's process must not re-run it.
+    path = tmp_path / "crash.rrd"
+    done = subprocess.run([sys.executable, "-c", CRASH, str(path)], capture_output=True,
+                          text=True, timeout=60, check=False,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 1, done.stderr
+    # The recorder's process outlives the crash to finish the file (it shares the captured
+    # stderr, so run() has waited for it; the loop is a margin).
+    deadline = time.monotonic() + 30
+    while not recording_complete(path) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert recording_complete(path)
+    assert read_entities(path)["/plots/reward"]["steps"] == {s: 1 for s in range(1, 6)}
+
+
+def test_a_recorder_that_cannot_start_is_a_one_line_error():
+    t0 = time.monotonic()
+    rec = FlightRecorder(VizConfig("connect", url="not-a-url"))
+    with pytest.raises(RecorderError, match="cannot start the rerun recording") as info:
+        rec.scalars(1, {"reward": 1.0})
+        rec.close()  # raises if the first call came before the child gave up
+    assert "\n" not in str(info.value)
+    assert not rec.enabled
+    rec.close()  # nothing left to finish
+    assert time.monotonic() - t0 < 30
+
+
+def test_an_unwritable_recording_path_is_an_error_at_once(tmp_path):
+    with pytest.raises(OSError):
+        FlightRecorder(VizConfig("file", path=tmp_path))  # a directory
