@@ -272,9 +272,16 @@ def _fly(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         viz_config = replace(viz_config, path=out / "flight-resume.rrd")
+    # The recorder's child process imports rerun while the link builds the twin (or waits for
+    # the vehicle's heartbeat): its start-up then costs the flight nothing.
+    recorder = FlightRecorder(viz_config, altitude=config.altitude)
     _LINK_ARGS.update(signing_key=args.signing_key, link_timeout=args.link_timeout)  # issue 6
-    link = _make_link(link_kind, terrain, config, sensor_rng, faults)
-    mviz = MissionViz(FlightRecorder(viz_config, altitude=config.altitude), terrain)
+    try:
+        link = _make_link(link_kind, terrain, config, sensor_rng, faults)
+    except BaseException:
+        recorder.close()
+        raise
+    mviz = MissionViz(recorder, terrain)
 
     sim_time_s = [0.0]  # the link's simulated clock after the last action, if it has one
 

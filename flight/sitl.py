@@ -428,15 +428,19 @@ def serve(terrain, port: int, host: str = "127.0.0.1", speed: float = 1.0,
     vehicle = SitlVehicle(terrain, np.random.default_rng(seed), conn.mav, speed, start_xy,
                           **(faults or {}))
 
+    # A flag, not an exception: an exception raised from the handler can land inside
+    # pymavlink's receive code, whose catch-all handlers would swallow it and keep serving.
+    stopping = [False]
+
     def stop(*_):
-        raise SystemExit(0)
+        stopping[0] = True
 
     old = signal.signal(signal.SIGTERM, stop)
     t_end = None if duration is None else time.monotonic() + duration
     if ready is not None:
         ready()
     try:
-        while t_end is None or time.monotonic() < t_end:
+        while not stopping[0] and (t_end is None or time.monotonic() < t_end):
             now = time.monotonic()
             for _ in range(200):
                 try:
