@@ -516,16 +516,6 @@ class MavlinkConfig:
             raise ValueError(f"setpoint_rate must be >= 20 Hz, got {self.setpoint_rate}")
 
 
-def action_speed(action: Action, speed: float, max_lateral_accel: float) -> float:
-    """Cruise speed, or less where the sharpest bend needs more than max_lateral_accel
-    (v^2 kappa_max), as TwinLink.action_speed."""
-    u = np.linspace(0.0, 1.0, 201)
-    d1, d2 = action.derivative(u, 1), action.derivative(u, 2)
-    kappa = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1)**3
-    k_max = float(kappa.max())
-    return speed if k_max <= 0 else float(min(speed, math.sqrt(max_lateral_accel / k_max)))
-
-
 class MavlinkLink:
     """A MAVLink vehicle as a `DroneLink`. See the module docstring.
 
@@ -809,7 +799,9 @@ class MavlinkLink:
         if not np.all(self.fence.contains(pts)):
             self._stream({"kind": "hold_here", "fallback": self._latest_pose()[1]})
             raise GeofenceBreach(f"action {action.name!r} leaves the geofence; refused")
-        speed = action_speed(action, c.speed, c.max_lateral_accel)
+        from twin.controller import cornering_speed  # pure numpy: no mujoco in this process
+
+        speed = cornering_speed(action, c.speed, c.max_lateral_accel)
         from twin.controller import SplineReference
 
         ref_gen = SplineReference(action, self.altitude, speed, 0.0, c.ramp_accel)

@@ -25,6 +25,7 @@ from twin.controller import (
     GeometricController,
     Reference,
     SplineReference,
+    cornering_speed,
     hold_reference,
 )
 from twin.estimator import (
@@ -233,17 +234,8 @@ class TwinLink:
         return out
 
     def action_speed(self, action: Action) -> float:
-        """The constant speed (m/s) to fly `action` at: the cruise speed, or less where the
-        action's sharpest bend would need more than max_lateral_accel (v^2 kappa_max); the
-        turn-back U-turn is the one that needs it."""
-        u = np.linspace(0.0, 1.0, 201)
-        d1, d2 = action.derivative(u, 1), action.derivative(u, 2)
-        kappa = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1)**3
-        k_max = float(kappa.max())
-        c = self.config
-        if k_max <= 0:
-            return c.speed
-        return float(min(c.speed, np.sqrt(c.max_lateral_accel / k_max)))
+        """The constant speed (m/s) to fly `action` at (twin.controller.cornering_speed)."""
+        return cornering_speed(action, self.config.speed, self.config.max_lateral_accel)
 
     def hold(self, duration: float | None = None) -> None:
         """Hover in place for `duration` s (default hold_time): after a flight, brake and

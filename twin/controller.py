@@ -28,6 +28,17 @@ from planner.actions import Action
 _E3 = np.array([0.0, 0.0, 1.0])
 
 
+def cornering_speed(action: Action, speed: float, max_lateral_accel: float) -> float:
+    """The constant speed (m/s) to fly `action` at: `speed`, or less where the action's
+    sharpest bend would need more than `max_lateral_accel` m/s^2 sideways (v^2 kappa_max);
+    of the paper's actions only the turn-back U-turn needs it."""
+    u = np.linspace(0.0, 1.0, 201)
+    d1, d2 = action.derivative(u, 1), action.derivative(u, 2)
+    kappa = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1) ** 3
+    k_max = float(kappa.max())
+    return speed if k_max <= 0 else float(min(speed, math.sqrt(max_lateral_accel / k_max)))
+
+
 @dataclass(frozen=True)
 class VehicleParams:
     """What the controller knows of the airframe.
