@@ -51,7 +51,12 @@ def run(steps: int, speed: float, planner: str = "bopomdp", iterations: int = 15
         wall = time.perf_counter() - t0
     finally:
         proc.terminate()
-        proc.wait(timeout=10)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:  # a vehicle deaf to SIGTERM is a bug: fail, but
+            proc.kill()                     # never leave it running behind the suite
+            proc.wait()
+            raise
     out = json.loads(stats.read_text())
     summary = json.loads((tmp / "run" / "summary.json").read_text())
     out.update(rc=rc, wall_s=wall, planning_s=summary["planning_time_s"])

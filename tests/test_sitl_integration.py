@@ -37,7 +37,12 @@ def test_fly_the_sitl_twin_over_udp(tmp_path):
         assert rc == 0
     finally:
         proc.terminate()
-        proc.wait(timeout=10)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:  # a vehicle deaf to SIGTERM is a bug: fail, but
+            proc.kill()                     # never leave it running behind the suite
+            proc.wait()
+            raise
     terrain = make_terrain("hills", terrain_stream(0))
     rows = list(csv.DictReader((out / "observations.csv").open()))
     assert len(rows) == 3 * 8  # one reading per sample point
