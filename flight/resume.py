@@ -128,17 +128,28 @@ def _read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
     return rows[0], rows[1:]
 
 
+def _records(path: Path, headers: tuple[tuple[str, ...], ...]):
+    """A log's header (one of `headers`) and its rows as (where, {column: text}) pairs,
+    each row checked to have one field per column ("where" is path:line for errors)."""
+    header, rows = _read_csv(path)
+    if tuple(header) not in headers:
+        raise ResumeError(f"{path}: unexpected header {','.join(header)[:80]!r}")
+
+    def records():
+        for line, row in enumerate(rows, start=2):
+            where = f"{path}:{line}"
+            if len(row) != len(header):
+                raise ResumeError(f"{where}: expected {len(header)} fields, got {len(row)}")
+            yield where, dict(zip(header, row, strict=True))
+
+    return header, records()
+
+
 def read_steps(path: Path) -> list[dict[str, Any]]:
     """The rows of steps.csv, checked: header, step numbers 0, 1, 2, ..., finite poses."""
-    header, rows = _read_csv(path)
-    if tuple(header) != STEP_COLUMNS:
-        raise ResumeError(f"{path}: unexpected header {','.join(header)[:80]!r}")
+    _, records = _records(path, (STEP_COLUMNS,))
     out = []
-    for line, row in enumerate(rows, start=2):
-        where = f"{path}:{line}"
-        if len(row) != len(STEP_COLUMNS):
-            raise ResumeError(f"{where}: expected {len(STEP_COLUMNS)} fields, got {len(row)}")
-        rec: dict[str, Any] = dict(zip(STEP_COLUMNS, row, strict=True))
+    for where, rec in records:
         rec["step"] = _int(rec["step"], "step", where)
         if rec["step"] != len(out):
             raise ResumeError(f"{where}: step {rec['step']} out of order (expected {len(out)})")
@@ -168,15 +179,9 @@ def read_observations(path: Path) -> tuple[list[str], list[dict[str, Any]]]:
     """The rows of observations.csv, checked against one of the known headers."""
     from flight.mission import OBSERVATION_COLUMNS, SCREENED_COLUMNS
 
-    header, rows = _read_csv(path)
-    if tuple(header) not in (OBSERVATION_COLUMNS, SCREENED_COLUMNS):
-        raise ResumeError(f"{path}: unexpected header {','.join(header)[:80]!r}")
+    header, records = _records(path, (OBSERVATION_COLUMNS, SCREENED_COLUMNS))
     out = []
-    for line, row in enumerate(rows, start=2):
-        where = f"{path}:{line}"
-        if len(row) != len(header):
-            raise ResumeError(f"{where}: expected {len(header)} fields, got {len(row)}")
-        rec: dict[str, Any] = dict(zip(header, row, strict=True))
+    for where, rec in records:
         rec["step"] = _int(rec["step"], "step", where)
         if rec["step"] < 1:
             raise ResumeError(f"{where}: step must be >= 1, got {rec['step']}")
