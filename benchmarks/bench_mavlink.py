@@ -27,6 +27,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from flight.cli import main  # noqa: E402
+from flight.sitl import stop_vehicle  # noqa: E402
 
 TARGET_GAP_S = 0.1
 
@@ -50,13 +51,8 @@ def run(steps: int, speed: float, planner: str = "bopomdp", iterations: int = 15
                    str(tmp / "run"), "--quiet"])
         wall = time.perf_counter() - t0
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:  # a vehicle deaf to SIGTERM is a bug: fail, but
-            proc.kill()                     # never leave it running behind the suite
-            proc.wait()
-            raise
+        if not stop_vehicle(proc):
+            raise SystemExit("the sitl vehicle ignored SIGTERM (killed)")
     out = json.loads(stats.read_text())
     summary = json.loads((tmp / "run" / "summary.json").read_text())
     out.update(rc=rc, wall_s=wall, planning_s=summary["planning_time_s"])

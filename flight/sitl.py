@@ -27,6 +27,7 @@ import json
 import math
 import os
 import signal
+import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -462,3 +463,17 @@ def serve(terrain, port: int, host: str = "127.0.0.1", speed: float = 1.0,
         if stats_path is not None:
             Path(stats_path).write_text(json.dumps(vehicle.stats.summary(), indent=2) + "\n")
     return vehicle.stats
+
+
+def stop_vehicle(proc: subprocess.Popen, timeout: float = 10.0) -> bool:
+    """Stop a `bopomdp sitl` subprocess with SIGTERM (it then writes its --stats file);
+    kill it if it is still running after `timeout` s, so none is ever left behind. Returns
+    whether it stopped on SIGTERM: a vehicle deaf to SIGTERM is a bug its caller may fail on."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+        return True
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return False

@@ -25,6 +25,7 @@ os.environ["MAVLINK20"] = "1"
 from flight.cli import EXIT_FAILSAFE, main  # noqa: E402
 from flight.failsafe import FailsafeConfig, GeofenceBreach  # noqa: E402
 from flight.mavlink_link import LinkError, MavlinkConfig, MavlinkLink  # noqa: E402
+from flight.sitl import stop_vehicle  # noqa: E402
 from planner.actions import ActionSet, Pose  # noqa: E402
 
 FS = FailsafeConfig()  # the limits the CLI's link flies with
@@ -51,12 +52,7 @@ def _sitl(tmp_path, *extra: str):
     try:
         yield f"mavlink://127.0.0.1:{port}", stats
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_vehicle(proc)
 
 
 def _fly(tmp_path, link: str, steps: int, *extra: str) -> tuple[int, dict]:

@@ -13,6 +13,7 @@ import numpy as np
 
 from flight.cli import main
 from flight.mission import terrain_stream
+from flight.sitl import stop_vehicle
 from twin.models.terrain_gen import make_terrain
 
 
@@ -36,13 +37,7 @@ def test_fly_the_sitl_twin_over_udp(tmp_path):
                    "--link-timeout", "5"])
         assert rc == 0
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:  # a vehicle deaf to SIGTERM is a bug: fail, but
-            proc.kill()                     # never leave it running behind the suite
-            proc.wait()
-            raise
+        assert stop_vehicle(proc), "the sitl vehicle ignored SIGTERM (killed)"
     terrain = make_terrain("hills", terrain_stream(0))
     rows = list(csv.DictReader((out / "observations.csv").open()))
     assert len(rows) == 3 * 8  # one reading per sample point
