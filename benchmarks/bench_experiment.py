@@ -1,22 +1,22 @@
-"""Experiment throughput: trials per second on the local process pool and on a local Ray,
-each with 1 and with 2 workers, in one run.
+"""Experiment throughput: trials per second with 1 and with 2 workers, on the local process
+pool and on a local Ray, in one run.
 
 Run: .venv/bin/python benchmarks/bench_experiment.py [--trials 16] [--steps 25]
-     [--iterations 150] [--repeat 2]
+     [--iterations 150] [--rounds 5]
 Each run is one BO-POMDP trial on two_pits (MCTS depth 3; ~1 s a trial with the defaults,
-so per-task overheads do not dominate). For each executor and worker count it prints the
-best wall time of `--repeat` runs (the least disturbed by other load on the machine; the
-1-minute load average is printed too), trials per second, the CPU seconds the workers
-spent (from /proc/PID/stat) and the cores they got (CPU / wall: 2.0 means two whole cores,
-less means something else on the machine took them), and the 2-worker / 1-worker speed-up.
-Target (issue 7): 2 workers at least 1.7x one worker.
+so per-task overheads do not dominate). Each executor is started once with two warm worker
+processes (ray.init(num_cpus=2) for Ray), and "1 worker" is the same executor with at most
+one trial in flight, so both counts run on the same warm processes. This VM's CPU speed
+drifts by tens of percent over seconds, so the counts alternate in back-to-back rounds
+(1-2, 2-1, ...), each round gives one speed-up, and the median round is the figure. It also
+prints the CPU seconds the workers spent (from /proc/PID/stat) and the cores they got (CPU /
+wall: 2.0 means two whole cores). Target (issue 7): 2 workers at least 1.7x one worker.
 
-Start-up is excluded from the timed part: Ray is started once (ray.init(num_cpus=2),
-several seconds) before any timing, and every executor is warmed up first (its worker
-processes started, the experiment code imported and the terrain built by a one-step
-trial), so the timings are the trials plus the scheduling and result transfer of each
-executor. The four runs must give identical
-results (checked).
+Start-up is excluded from the timed part: Ray is started once (several seconds) before any
+timing, and every executor is warmed up first (its worker processes started, the experiment
+code imported and the terrain built by a one-step trial), so the timings are the trials plus
+the scheduling and result transfer of each executor. Every run must give identical results
+(checked).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import statistics
 import time
 from pathlib import Path
 
@@ -63,7 +64,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=16)
     ap.add_argument("--steps", type=int, default=25)
     ap.add_argument("--iterations", type=int, default=150)
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
     config = ExperimentConfig(
         mission=MissionConfig(terrain="two_pits", steps=args.steps, kappa=5.0,
@@ -71,44 +72,49 @@ def main() -> None:
         planners=("bopomdp",), trials=args.trials)
     plan = RunPlan.single(config)
     print(f"{args.trials} BO-POMDP trials of {args.steps} steps, {args.iterations} MCTS "
-          f"iterations, two_pits; os.cpu_count() = {os.cpu_count()}, best of {args.repeat}; "
+          f"iterations, two_pits; os.cpu_count() = {os.cpu_count()}, {args.rounds} rounds; "
           f"load average {os.getloadavg()[0]:.2f}")
 
     import ray
 
     ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING,
              log_to_driver=False, runtime_env={"env_vars": dict(THREAD_ENV)})
-    rates: dict[str, dict[int, float]] = {}
+    speedups: dict[str, list[float]] = {}
+    rates: dict[str, float] = {}
     reference = None
     try:
         for name, make in (("local pool", LocalExecutor), ("local Ray", RayExecutor)):
-            rates[name] = {}
-            for workers in (1, 2):
-                executor = make(workers=workers)
-                runs = []
-                with executor:
-                    pids = executor.warm_up(config)  # start-up excluded from the timing
-                    assert len(pids) == workers, f"{name}: warmed {len(pids)} workers"
-                    for _ in range(args.repeat):
+            executor = make(workers=2)
+            runs: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+            with executor:
+                pids = executor.warm_up(config)  # start-up excluded from the timing
+                assert len(pids) == 2, f"{name}: warmed {len(pids)} workers"
+                for r in range(args.rounds):
+                    for workers in ((1, 2) if r % 2 == 0 else (2, 1)):
+                        executor.capacity = workers  # at most this many trials in flight
                         wall, cpu, records = timed(plan, executor, pids)
-                        runs.append((wall, cpu))
+                        runs[workers].append((wall, cpu))
                         if reference is None:
                             reference = deterministic(records)
                         assert deterministic(records) == reference, f"{name}: other results"
-                wall, cpu = min(runs)
-                rates[name][workers] = args.trials / wall
-                print(f"{name:>10}, {workers} worker{'s' if workers > 1 else ' '}: "
-                      f"{wall:6.2f} s, {rates[name][workers]:5.2f} trials/s, worker CPU "
-                      f"{cpu:6.2f} s, {cpu / wall:4.2f} cores")
+            for workers, label in ((1, "1 worker "), (2, "2 workers")):
+                walls = [w for w, _ in runs[workers]]
+                cores = [c / w for w, c in runs[workers]]
+                print(f"{name:>10}, {label}: {statistics.median(walls):6.2f} s median "
+                      f"({min(walls):.2f}-{max(walls):.2f}), "
+                      f"{args.trials / statistics.median(walls):5.2f} trials/s, "
+                      f"{statistics.median(cores):4.2f} cores")
+            speedups[name] = [w1 / w2 for (w1, _), (w2, _) in zip(runs[1], runs[2], strict=True)]
+            rates[name] = args.trials / statistics.median(w for w, _ in runs[2])
     finally:
         ray.shutdown()
-    for name, r in rates.items():
-        ratio = r[2] / r[1]
-        print(f"{name:>10}: 2 workers / 1 worker = {ratio:.2f}x "
-              f"({'meets' if ratio >= 1.7 else 'misses'} the 1.7x target)")
-    both = rates["local Ray"][2] / rates["local pool"][2]
-    print(f"local Ray / local pool at 2 workers: {both:.2f}; load average "
-          f"{os.getloadavg()[0]:.2f}")
+    for name, ratios in speedups.items():
+        ratio = statistics.median(ratios)
+        print(f"{name:>10}: 2 workers / 1 worker = {ratio:.2f}x median of rounds "
+              f"({', '.join(f'{x:.2f}' for x in ratios)}; "
+              f"{'meets' if ratio >= 1.7 else 'misses'} the 1.7x target)")
+    print(f"local Ray / local pool at 2 workers: {rates['local Ray'] / rates['local pool']:.2f};"
+          f" load average {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -6,27 +6,35 @@ run, and prints both real-time factors and their ratio. Target: >= 100x real tim
 core. Then flies the same `bopomdp fly` mission with rerun logging to a file and with
 `--rerun off`, and times the recorder's own calls inside the logged flights. Target
 (issue 5): logging at most 10% of a flight's wall time.
-The runs are interleaved over several rounds and the best round of each is kept, so a
-busy machine slows both alike rather than skewing the ratio.
+The real-time factors are interleaved over several rounds and the best round of each is
+kept; the flights are timed in back-to-back pairs (see logging_overhead).
 
-    .venv/bin/python benchmarks/bench_twin.py [--terrain hills] [--actions 20]
+    .venv/bin/python benchmarks/bench_twin.py [--terrain hills] [--actions 20] [--pairs 16]
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import io
-import tempfile
-import time
+import os
 
-import mujoco
-import numpy as np
+# One BLAS thread, as `bopomdp fly` has (flight/__init__.py), set before numpy loads: with
+# two, OpenBLAS's spinning threads fight the recorder's process for the second core.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from flight.cli import main as bopomdp
-from flight.twin_link import TwinLink, make_twin_link
-from planner.actions import ActionSet, Pose
-from twin.models.terrain_gen import make_terrain
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import io  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from flight.cli import main as bopomdp  # noqa: E402
+from flight.twin_link import TwinLink, make_twin_link  # noqa: E402
+from planner.actions import ActionSet, Pose  # noqa: E402
+from twin.models.terrain_gen import make_terrain  # noqa: E402
 
 
 def fly_rtf(link: TwinLink, aset: ActionSet, n_actions: int) -> float:
@@ -48,25 +56,35 @@ def raw_rtf(model: mujoco.MjModel, altitude: float, n_steps: int) -> float:
     return n_steps * model.opt.timestep / (time.perf_counter() - wall0)
 
 
-def mission_wall_time(rerun: str, steps: int, out: str, planner: str) -> float:
-    """Wall seconds of one `bopomdp fly` on the twin (terrain, kernel, depth: defaults)."""
+def mission_wall_time(rerun: str, steps: int, out: str, planner: str,
+                      command: bool = False) -> float:
+    """Wall seconds of one `bopomdp fly` on the twin (terrain, kernel, depth: defaults): in
+    this process (warm: nothing left to import), or with command=True the whole command in a
+    new process, start to exit, as a user runs it."""
     argv = ["fly", "--steps", str(steps), "--planner", planner, "--seed", "3", "--out", out,
             "--quiet", "--rerun", rerun]
     t0 = time.perf_counter()
-    with contextlib.redirect_stdout(io.StringIO()):
-        status = bopomdp(argv)
+    if command:
+        status = subprocess.run([sys.executable, "-m", "flight.cli", *argv],
+                                stdout=subprocess.DEVNULL, check=False).returncode
+    else:
+        with contextlib.redirect_stdout(io.StringIO()):
+            status = bopomdp(argv)
     if status != 0:
         raise SystemExit(f"bopomdp fly failed with status {status}")
     return time.perf_counter() - t0
 
 
-def logging_overhead(steps: int, rounds: int, planner: str) -> tuple[float, float, float]:
-    """The same flight with and without the rerun file, `rounds` times each, interleaved,
-    after one warm-up flight (imports and first calls count for neither). Returns the
-    median wall time with logging, without, and the median share of the logged flights'
-    wall time spent inside the recorder itself (timed around every FlightRecorder and
-    MissionViz call: the direct measure, immune to the run-to-run noise of whole flights,
-    which on this VM swing by +-20% with disk-sync latency)."""
+def logging_overhead(steps: int, pairs: int, planner: str,
+                     command: bool = False) -> tuple[np.ndarray, float]:
+    """The same flight with and without the rerun file, as `pairs` back-to-back pairs whose
+    order alternates (off-file, file-off, ...), after one warm-up flight (imports and first
+    calls count for neither). This VM's CPU speed drifts by tens of percent over seconds, so
+    each pair's ratio, taken over a few seconds, is the figure; their median is robust to a
+    slow spell. Returns the paired ratios (with / without) and the median share of the
+    logged flights' wall time spent inside the recorder's own calls on the flight's thread
+    (timed around every FlightRecorder and MissionViz call; NaN for command=True, whose
+    flights run in other processes)."""
     from flight import viz
 
     spent = [0.0]
@@ -84,21 +102,24 @@ def logging_overhead(steps: int, rounds: int, planner: str) -> tuple[float, floa
                  for cls, names in ((viz.FlightRecorder, ("__init__", "terrain", "close")),
                                     (viz.MissionViz, ("on_step",)))
                  for name in names}
-    with_log, without, shares = [], [], []
+    ratios, shares = [], []
     with tempfile.TemporaryDirectory() as tmp:
         mission_wall_time("file", 1, f"{tmp}/warm", planner)
         for (cls, name), fn in originals.items():
             setattr(cls, name, timed(fn))
         try:
-            for i in range(rounds):
-                without.append(mission_wall_time("off", steps, f"{tmp}/off{i}", planner))
-                spent[0] = 0.0
-                with_log.append(mission_wall_time("file", steps, f"{tmp}/file{i}", planner))
-                shares.append(spent[0] / with_log[-1])
+            for i in range(pairs):
+                wall = {}
+                for mode in (("off", "file") if i % 2 == 0 else ("file", "off")):
+                    spent[0] = 0.0
+                    wall[mode] = mission_wall_time(mode, steps, f"{tmp}/{mode}{i}", planner,
+                                                   command)
+                shares.append(np.nan if command else spent[0] / wall["file"])
+                ratios.append(wall["file"] / wall["off"])
         finally:
             for (cls, name), fn in originals.items():
                 setattr(cls, name, fn)
-    return float(np.median(with_log)), float(np.median(without)), float(np.median(shares))
+    return np.array(ratios), float(np.median(shares))
 
 
 def main() -> None:
@@ -107,8 +128,11 @@ def main() -> None:
     ap.add_argument("--actions", type=int, default=20, help="actions per round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--control-rate", type=float, default=50.0)
-    ap.add_argument("--mission-steps", type=int, default=10,
-                    help="steps of the flight timed with and without logging")
+    ap.add_argument("--mission-steps", type=int, default=25,
+                    help="steps of the flight timed with and without logging (default: the "
+                         "default flight's)")
+    ap.add_argument("--pairs", type=int, default=16,
+                    help="flights with and without logging, timed back to back")
     ap.add_argument("--planner", default="bopomdp",
                     help="planner of that flight (default: the default flight's)")
     args = ap.parse_args()
@@ -131,12 +155,16 @@ def main() -> None:
     print(f"raw mj_step, same model (the limit):                  {best_raw:8.1f} x real time")
     print(f"ratio fly / raw: {best_fly / best_raw:.3f}   target >= 100x real time: "
           f"{'met' if best_fly >= 100 else 'NOT met'}")
-    logged, bare, share = logging_overhead(args.mission_steps, args.rounds, args.planner)
-    print(f"bopomdp fly --planner {args.planner}, {args.mission_steps} steps, median of "
-          f"{args.rounds}: {bare:.2f} s with --rerun off, {logged:.2f} s writing flight.rrd "
-          f"({(logged / bare - 1) * 100:+.1f}%)")
-    print(f"time inside the rerun recorder: {share * 100:.1f}% of the logged flight's wall "
-          f"time (target <= 10%: {'met' if share <= 0.10 else 'NOT met'})")
+    print(f"bopomdp fly --planner {args.planner}, {args.mission_steps} steps, writing "
+          f"flight.rrd against --rerun off, {args.pairs} pairs each:")
+    for command, label in ((True, "the whole command, start to exit"),
+                           (False, "the flight in a warm process   ")):
+        ratios, share = logging_overhead(args.mission_steps, args.pairs, args.planner, command)
+        q1, median, q3 = (np.percentile(ratios, [25, 50, 75]) - 1) * 100
+        print(f"  {label}: wall time {median:+5.1f}% (median; quartiles {q1:+.1f}% to "
+              f"{q3:+.1f}%)   target <= +10%: {'met' if median <= 10 else 'NOT met'}")
+    print(f"time inside the rerun recorder's calls on the flight's thread: {share * 100:.1f}% "
+          f"of the logged flight's wall time")
 
 if __name__ == "__main__":
     main()

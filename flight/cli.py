@@ -229,6 +229,19 @@ def _make_link(kind: str, terrain, config, rng: np.random.Generator, faults=()):
 
 
 def _fly(args: argparse.Namespace) -> int:
+    from flight.viz import RecorderProcess
+
+    # The recorder's process starts first, so that its imports (rerun, matplotlib, the GP)
+    # run beside this process's own (MuJoCo, the planner) and the twin's build.
+    process = RecorderProcess() if args.rerun[0] in ("file", "spawn", "connect") else None
+    try:
+        return _fly_with(args, process)
+    finally:
+        if process is not None:
+            process.stop()  # only if no recording took it (a bad argument, say)
+
+
+def _fly_with(args: argparse.Namespace, process) -> int:
     from flight import report
     from flight.experiment import prepare_out_dir
     from flight.mission import (
@@ -272,9 +285,7 @@ def _fly(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         viz_config = replace(viz_config, path=out / "flight-resume.rrd")
-    # The recorder's child process imports rerun while the link builds the twin (or waits for
-    # the vehicle's heartbeat): its start-up then costs the flight nothing.
-    recorder = FlightRecorder(viz_config, altitude=config.altitude)
+    recorder = FlightRecorder(viz_config, altitude=config.altitude, process=process)
     _LINK_ARGS.update(signing_key=args.signing_key, link_timeout=args.link_timeout)  # issue 6
     try:
         link = _make_link(link_kind, terrain, config, sensor_rng, faults)

@@ -17,14 +17,16 @@ Entity paths (all in the ENU world frame, metres):
 Timelines: `step` (mission step) for the belief, plan, candidates and scalars; `sim_time`
 (seconds) for poses and rays.
 
-The rerun SDK runs in a child process (FlightRecorder): the flight's thread only computes
-the belief posterior and metrics and queues plain arrays.
+The rerun SDK runs in a child process (FlightRecorder), which also keeps its own copy of the
+belief, fed each step's new observations, and computes the map posterior and the metrics on
+it: the flight's thread only queues plain arrays.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import pickle
 import sys
 import time
 import types
@@ -146,11 +148,37 @@ class _Logger:
                                                        triangle_indices=faces,
                                                        vertex_colors=colours), static=True)
 
-    def belief(self, step: int, xs: np.ndarray, ys: np.ndarray, vertices: np.ndarray,
-               std: np.ndarray, error: np.ndarray, prior_std: float) -> None:
+    def grid(self, xs: np.ndarray, ys: np.ndarray, truth: np.ndarray,
+             grad_truth: np.ndarray) -> None:
+        """The belief's map grid (n x n over xs, ys) and the ground truth on it, once."""
+        gx, gy = np.meshgrid(xs, ys)
+        self._grid = (xs, ys, np.column_stack([gx.ravel(), gy.ravel()]), truth, grad_truth)
+
+    def belief_reset(self, kernel, noise_var: float, prior_mean: float,
+                     jitter_max: float) -> None:
+        """Start this process's copy of the flight's belief, empty, from its hyper-parameters
+        (at the first step, or when the flight's belief was refitted or rewritten)."""
+        from planner.gp import GaussianProcess, PosteriorCache
+
+        self._gp = GaussianProcess(kernel, noise_var, prior_mean, jitter_max)
+        self._cache = PosteriorCache(self._gp, self._grid[2])
+
+    def belief(self, step: int, X: np.ndarray, y: np.ndarray) -> None:
+        """Condition the copy of the belief on the step's new observations, then draw the mean
+        as a surface coloured by std, std and |error| as images, and plot RMSE, WRMSE and
+        MNLL (planner.metrics) on the same grid, from the same posterior."""
+        from planner.metrics import mnll, rmse, wrmse
+
         rr = self._rr
         self._step(step)
-        std_rgb = _colormap(std, 0.0, prior_std, "viridis")  # (n, n, 3)
+        self._gp.add(X, y)
+        xs, ys, pts, truth, grad_truth = self._grid
+        n = len(xs)
+        post = self._cache.posterior()
+        std = post.std.reshape(n, n)
+        error = np.abs(post.mean - truth).reshape(n, n)
+        vertices = np.column_stack([pts, post.mean])
+        std_rgb = _colormap(std, 0.0, float(np.sqrt(self._gp.kernel.variance)), "viridis")
         colours = std_rgb.reshape(-1, 3)
         if not self._belief_faces_logged:
             _, faces = grid_mesh(xs, ys, std)
@@ -164,6 +192,9 @@ class _Logger:
         # Images: row 0 is drawn at the top, so flip to put the smallest y at the bottom.
         self._rec.log("maps/std", rr.Image(std_rgb[::-1]))
         self._rec.log("maps/error", rr.Image(_colormap(error[::-1], 0.0, None, "magma")))
+        self.scalars(step, [("rmse", rmse(post.mean, truth)),
+                            ("wrmse", wrmse(post.mean, truth, grad_truth)),
+                            ("mnll", mnll(post.mean, post.var, truth))])
 
     def _body(self, name: str, colour: tuple[int, int, int]) -> None:
         """The vehicle's body under its pose entity, logged once (static): the pose moves it."""
@@ -228,12 +259,12 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-def _recorder_process(config: VizConfig, altitude: float, recording_id: str | None,
-                      inbox, status) -> None:
-    """The child process: start the recording, report ("ready" or "error", text) on `status`,
-    then log every (method, args) message from `inbox` until None, the parent's end of the
-    pipe closing (the parent is gone: a crash) or SIGTERM; then finish the recording, so the
-    file is complete in every case."""
+def _recorder_process(inbox, status) -> None:
+    """The child process: import what logging needs (while the parent sets its flight up),
+    wait for ("open", (config, altitude, recording_id)), start the recording and report
+    ("ready" or "error", text) on `status`, then log every (method, args) message from
+    `inbox` until None, the parent's end of the pipe closing (the parent is gone: a crash)
+    or SIGTERM; then finish the recording, so the file is complete in every case."""
     import signal
 
     def report(kind: str, text: str) -> None:
@@ -245,10 +276,22 @@ def _recorder_process(config: VizConfig, altitude: float, recording_id: str | No
     stop = []
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    import rerun  # noqa: F401  (the imports the logger's first calls need, done up front)
+
+    import planner.gp  # noqa: F401
+    for name in ("terrain", "viridis", "magma", "plasma"):
+        _lut(name)
     try:
-        logger = _Logger(config, altitude, recording_id)
+        message = inbox.recv()
+    except (EOFError, OSError):  # the parent is gone before it opened a recording
+        os._exit(0)
+    if message is None:
+        os._exit(0)
+    try:
+        logger = _Logger(*message[1])
     except Exception as exc:
-        report("error", f"cannot start the rerun recording ({config.mode}): {_one_line(exc)}")
+        report("error", f"cannot start the rerun recording ({message[1][0].mode}): "
+                        f"{_one_line(exc)}")
         raise SystemExit(1) from None
     report("ready", "")
     failed = False
@@ -275,14 +318,53 @@ def _recorder_process(config: VizConfig, altitude: float, recording_id: str | No
     os._exit(0)  # the file is complete: skip the interpreter's slow teardown
 
 
+class RecorderProcess:
+    """The recorder's child process (spawn), started ahead of the flight so that its imports
+    (rerun, matplotlib, the GP) overlap the caller's own set-up; a FlightRecorder then opens
+    the recording in it. stop() ends one that no recording ever took."""
+
+    def __init__(self) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        inbox, self.pipe = ctx.Pipe(duplex=False)
+        self.status, status_end = ctx.Pipe(duplex=False)
+        self.proc = ctx.Process(target=_recorder_process, name="rerun-recorder", daemon=True,
+                                args=(inbox, status_end))
+        # The child needs this module alone: hide __main__ so spawn does not re-run the
+        # caller's script in it (slow, and fatal to a script without a __main__ guard).
+        main = sys.modules["__main__"]
+        sys.modules["__main__"] = types.ModuleType("__main__")
+        try:
+            self.proc.start()
+        finally:
+            sys.modules["__main__"] = main
+        inbox.close()  # the child holds the only reading end: it sees EOF if we die
+        status_end.close()
+        self.taken = False
+
+    def stop(self) -> None:
+        """End the process if no FlightRecorder took it (it exits on the closed pipe)."""
+        if self.taken:
+            return
+        self.taken = True
+        self.pipe.close()
+        self.status.close()
+        self.proc.join(10.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+
+
 class FlightRecorder:
     """Writes (or streams) one mission's recording; every method is a no-op when off.
 
     altitude: the mapping altitude in metres (where plans and candidates are drawn).
+    process: a RecorderProcess started earlier (its imports done by now), else a new one.
 
     The rerun work (colormaps, Arrow conversion, rr calls) runs in a child process (spawn):
-    each method computes what needs the caller's objects (the belief posterior and its
-    metrics, the candidates' splines) and queues plain arrays; a thread sends them down a
+    each method takes from the caller's objects what the child needs (the belief's new
+    observations, the candidates' splines) and queues plain arrays; a thread sends them down a
     pipe, off the caller's thread. A child that cannot start reports it; the error is raised
     (RecorderError, one line) by the next call or by close(). close() waits for the child, so
     a file is complete when it returns; if this process dies instead, the child sees its
@@ -292,41 +374,33 @@ class FlightRecorder:
     CLOSE_TIMEOUT_S = 60.0
 
     def __init__(self, config: VizConfig, altitude: float = 0.0,
-                 recording_id: str | None = None) -> None:
+                 recording_id: str | None = None,
+                 process: RecorderProcess | None = None) -> None:
         self.config = config
         self.altitude = float(altitude)
         self._proc = None
-        self._grid: tuple | None = None  # points, truth, true gradient, PosteriorCache
+        self._grid: bool | None = None  # the map grid was sent to the child
+        self._sent = (np.zeros((0, 2)), np.zeros(0), b"")  # the child's belief
         if config.mode == "off":
+            if process is not None:
+                process.stop()
             return
         if config.mode == "file":  # the usual failures, at once and in this process
             path = Path(config.path)
             path.parent.mkdir(parents=True, exist_ok=True)
             with open(path, "ab"):
                 pass
-        import multiprocessing as mp
         import queue
         import threading
 
-        ctx = mp.get_context("spawn")
-        inbox, self._pipe = ctx.Pipe(duplex=False)
-        self._status, status_end = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_recorder_process, name="rerun-recorder", daemon=True,
-                                 args=(config, self.altitude, recording_id, inbox, status_end))
-        # The child needs this module alone: hide __main__ so spawn does not re-run the
-        # caller's script in it (slow, and fatal to a script without a __main__ guard).
-        main = sys.modules["__main__"]
-        sys.modules["__main__"] = types.ModuleType("__main__")
-        try:
-            self._proc.start()
-        finally:
-            sys.modules["__main__"] = main
-        inbox.close()  # the child holds the only reading end: it sees EOF if we die
-        status_end.close()
+        process = process if process is not None and not process.taken else RecorderProcess()
+        process.taken = True
+        self._proc, self._pipe, self._status = process.proc, process.pipe, process.status
         self._ready = self._done = False
         self._error: str | None = None
         self._next_poll = 0.0
         self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._outbox.put(("open", (config, self.altitude, recording_id)))
         self._sender = threading.Thread(target=self._send_all, name="rerun-recorder-send",
                                         daemon=True)
         self._sender.start()
@@ -405,33 +479,35 @@ class FlightRecorder:
         self._send("terrain", np.array(xs, dtype=float), np.array(ys, dtype=float),
                    np.array(terrain.heights, dtype=float))
 
-    def belief(self, step: int, terrain, gp) -> dict[str, float]:
-        """The belief mean as a surface coloured by std; std and |error| as images. Returns
-        RMSE, WRMSE and MNLL (planner.metrics) on the same grid, from the same posterior, so
-        the per-step plots cost no second query. The posterior and the metrics are computed
-        here (the GP lives here); the drawing is the child's."""
+    def belief(self, step: int, terrain, gp) -> None:
+        """The belief mean as a surface coloured by std, std and |error| as images, and RMSE,
+        WRMSE and MNLL (planner.metrics) on the same grid. The child keeps its own copy of
+        the belief, so this sends only the observations added since the last step (all of
+        them, with the hyper-parameters, when the copy must start again): the flight's
+        thread does no grid query at all."""
         if not self.enabled:
-            return {}
-        from planner.gp import PosteriorCache
-        from planner.metrics import mnll, rmse, wrmse
-
-        n = self.config.grid
-        xs = np.linspace(*terrain.x_range, n)
-        ys = np.linspace(*terrain.y_range, n)
-        if self._grid is None or self._grid[3].gp is not gp:
+            return
+        if self._grid is None:
+            n = self.config.grid
+            xs = np.linspace(*terrain.x_range, n)
+            ys = np.linspace(*terrain.y_range, n)
             gx, gy = np.meshgrid(xs, ys)
             pts = np.column_stack([gx.ravel(), gy.ravel()])
-            self._grid = (pts, terrain.height(pts), terrain.gradient(pts),
-                          PosteriorCache(gp, pts))
-        pts, truth, grad_truth, cache = self._grid
-        post = cache.posterior()
-        mean = np.array(post.mean, dtype=float)
-        error = np.abs(mean - truth).reshape(n, n)
-        self._send("belief", int(step), xs, ys, np.column_stack([pts, mean]),
-                   np.array(post.std, dtype=float).reshape(n, n), error,
-                   float(np.sqrt(gp.kernel.variance)))
-        return {"rmse": rmse(post.mean, truth), "wrmse": wrmse(post.mean, truth, grad_truth),
-                "mnll": mnll(post.mean, post.var, truth)}
+            self._send("grid", xs, ys, np.array(terrain.height(pts), dtype=float),
+                       np.array(terrain.gradient(pts), dtype=float))
+            self._grid = True
+        X, y = gp.X, gp.y
+        hyper = pickle.dumps((gp.kernel, gp.noise_var, gp.prior_mean, gp.jitter_max))
+        sent_X, sent_y, sent_hyper = self._sent
+        k = len(sent_y)
+        # A refit changes the hyper-parameters; a truncate-and-regrow may change old rows.
+        if (hyper != sent_hyper or len(y) < k or not np.array_equal(X[:k], sent_X)
+                or not np.array_equal(y[:k], sent_y)):
+            self._send("belief_reset", gp.kernel, gp.noise_var, gp.prior_mean,
+                       gp.jitter_max)
+            k = 0
+        self._send("belief", int(step), np.array(X[k:]), np.array(y[k:]))
+        self._sent = (np.array(X), np.array(y), hyper)
 
     def vehicle(self, sim_time: np.ndarray | float, est_position: np.ndarray,
                 est_quat_wxyz: np.ndarray, true_position: np.ndarray | None = None,
@@ -590,11 +666,11 @@ class MissionViz:
             [rec.samples.xy, np.full(len(rec.samples.z), alt)])))[ok]
         if len(hits):
             r.rays(float(rec.samples.t[ok][-1]), origins, hits)
-        metrics = {} if rec.belief is None else r.belief(rec.step, self.terrain, rec.belief)
-        values = {"reward": rec.reward, "accumulated_reward": rec.accumulated,
-                  "planning_time_s": rec.planning_time_s,
-                  "tracking_error_m": info.get("tracking_error_m"), **metrics}
-        r.scalars(rec.step, values)
+        if rec.belief is not None:
+            r.belief(rec.step, self.terrain, rec.belief)
+        r.scalars(rec.step, {"reward": rec.reward, "accumulated_reward": rec.accumulated,
+                             "planning_time_s": rec.planning_time_s,
+                             "tracking_error_m": info.get("tracking_error_m")})
 
     def close(self) -> None:
         self.recorder.close()

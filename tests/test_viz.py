@@ -1,5 +1,6 @@
 """The rerun recording of a flight, read back with rerun's own reader."""
 
+import multiprocessing
 import subprocess
 import sys
 import time
@@ -89,6 +90,8 @@ def test_bad_viz_arguments_are_one_line_errors(argv, tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("bopomdp: error:") and "\n" not in err
+    # A recorder process started ahead of the flight is stopped, not left behind.
+    assert multiprocessing.active_children() == []
 
 
 def test_std_image_shrinks_where_the_drone_flew(kinematic_run):
@@ -166,3 +169,63 @@ def test_a_recorder_that_cannot_start_is_a_one_line_error():
 def test_an_unwritable_recording_path_is_an_error_at_once(tmp_path):
     with pytest.raises(OSError):
         FlightRecorder(VizConfig("file", path=tmp_path))  # a directory
+
+
+def _scalar_series(path: Path, entity: str) -> dict[int, float]:
+    """step -> value of one plots/ entity, read back with rerun's reader."""
+    from rerun.chunk import RrdReader
+
+    series = {}
+    for chunk in RrdReader(str(path)).stream():
+        if str(chunk.entity_path) == entity:
+            batch = chunk.to_record_batch()
+            for step, value in zip(batch.column("step").to_pylist(),
+                                   batch.column("Scalars:scalars").to_pylist(), strict=True):
+                series[int(step)] = float(value[0])
+    return series
+
+
+def test_the_recorders_copy_of_the_belief_plots_the_flights_metrics(tmp_path):
+    # The child process keeps its own copy of the belief from the observations it is sent;
+    # its metrics must be those of the flight's own GP, including after the flight drops
+    # observations (truncate) and after it changes the hyper-parameters (a refit).
+    from dataclasses import replace
+
+    from planner.gp import GaussianProcess
+    from planner.kernels import RBF
+    from planner.metrics import mnll, rmse, wrmse
+    from twin.models.terrain_gen import make_terrain
+
+    terrain = make_terrain("hills", np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    gp = GaussianProcess(RBF(variance=1.0, lengthscale=1.0), noise_var=0.05 ** 2)
+    path = tmp_path / "b.rrd"
+    rec = FlightRecorder(VizConfig("file", path=path, grid=30))
+    n = 30
+    gx, gy = np.meshgrid(np.linspace(*terrain.x_range, n), np.linspace(*terrain.y_range, n))
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    expected = {}
+    for step in range(1, 6):
+        if step == 3:
+            gp.truncate(gp.n - 4)  # old rows dropped, then new ones: the copy starts again
+        if step == 4:
+            gp.kernel = replace(gp.kernel, lengthscale=0.7)  # as a refit would
+            gp_new = GaussianProcess(gp.kernel, gp.noise_var)
+            gp_new.add(gp.X, gp.y)
+            gp = gp_new
+        X = rng.uniform(-2.0, 2.0, (8, 2))
+        gp.add(X, terrain.height(X) + rng.normal(0.0, 0.05, 8))
+        rec.belief(step, terrain, gp)
+        post = gp.posterior(pts, grad=False)
+        truth = terrain.height(pts)
+        expected[step] = {"rmse": rmse(post.mean, truth),
+                          "wrmse": wrmse(post.mean, truth, terrain.gradient(pts)),
+                          "mnll": mnll(post.mean, post.var, truth)}
+    rec.close()
+    for name in ("rmse", "wrmse", "mnll"):
+        got = _scalar_series(path, f"/plots/{name}")
+        assert sorted(got) == list(range(1, 6)), name
+        for step, value in got.items():
+            # Same data, same kernel; the copy conditions in other blocks and the grid cache
+            # sums its variance terms in another order, so only rounding may differ.
+            assert value == pytest.approx(expected[step][name], rel=1e-9, abs=1e-9), (name, step)
