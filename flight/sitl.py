@@ -9,13 +9,21 @@ commander:
   MAV_SENSOR_ROTATION_PITCH_270, centimetres, signal_quality 1 and current = max when there is
   no valid reading) at 25 Hz of sim time; time_boot_ms is sim time.
 - COMMAND_LONG: COMPONENT_ARM_DISARM (400), NAV_TAKEOFF (22, param7 = target altitude, local
-  z up, m; no GPS here), NAV_LAND (21), DO_SET_MODE (176); SET_MODE; every command is
-  answered with COMMAND_ACK (unknown ones MAV_RESULT_UNSUPPORTED).
+  z up, m; no GPS here; NaN: MIS_TAKEOFF_ALT above the ground), NAV_LAND (21), DO_SET_MODE
+  (176), REQUEST_MESSAGE (512) for AUTOPILOT_VERSION, HOME_POSITION and EXTENDED_SYS_STATE,
+  REQUEST_AUTOPILOT_CAPABILITIES (520); SET_MODE; every command is answered with COMMAND_ACK
+  (unknown ones MAV_RESULT_UNSUPPORTED; SET_MESSAGE_INTERVAL too: the rates are fixed),
+  a requested message follows its ACK. HOME_POSITION is local only (x, y, z NED of the
+  ground where the vehicle stood when armed, or stands; latitude and longitude 0: no GPS;
+  altitude its local height).
+- EXTENDED_SYS_STATE (landed state) at 1 Hz; the parameter protocol for the PX4 parameters
+  the vehicle obeys (flight.sitl_params: MIS_TAKEOFF_ALT, COM_OF_LOSS_T, MPC_LAND_SPEED).
+These are what MAVSDK asks for on connecting and to fly (README: examples/mavsdk_fly.py).
 - SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) with PX4's offboard rules: OFFBOARD is
-  refused unless setpoints arrived within the last 0.5 s; in OFFBOARD, 1 s (wall) without
-  one holds position (AUTO_LOITER), and `loss_land_s` later it lands. Between setpoints the
-  position is extrapolated with the setpoint's velocity and acceleration (the link streams
-  at 30 Hz wall; at --speed 5 that is every 0.17 s of sim time).
+  refused unless setpoints arrived within the last 0.5 s; in OFFBOARD, COM_OF_LOSS_T (1 s
+  wall) without one holds position (AUTO_LOITER), and `loss_land_s` later it lands. Between
+  setpoints the position is extrapolated with the setpoint's velocity and acceleration (the
+  link streams at 30 Hz wall; at --speed 5 that is every 0.17 s of sim time).
 The server listens on udpin HOST:PORT and answers whoever sends to it (pymavlink's udpin),
 so a client connects with `--link mavlink://HOST:PORT` (udpout). With a signing key, its
 frames are signed and unsigned frames are refused.
@@ -56,6 +64,7 @@ from flight.mavlink_link import (  # noqa: E402
     quat_to_euler,
     yaw_ned_to_enu,
 )
+from flight.sitl_params import MAV_PARAM_TYPE_REAL32, VehicleParams  # noqa: E402
 from twin.controller import Reference, hold_reference  # noqa: E402
 from twin.estimator import quat_yaw  # noqa: E402
 from twin.rangefinder import apply_sensor_model  # noqa: E402
@@ -64,7 +73,12 @@ MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 = 2, 12
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE = 3, 4
 MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
 MAV_RESULT_UNSUPPORTED = 3
-OFFBOARD_LOSS_S = 1.0  # PX4's COM_OF_LOSS_T default
+MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR = 1, 2
+MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 3, 4
+MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION, MSG_EXTENDED_SYS_STATE = 148, 242, 245
+# AUTOPILOT_VERSION capabilities: PARAM_FLOAT (2), SET_POSITION_TARGET_LOCAL_NED (128),
+# MAVLINK2 (8192).
+CAPABILITIES = 2 | 128 | 8192
 OFFBOARD_ENTRY_S = 0.5  # setpoints must be this fresh to enter OFFBOARD
 # --range-fault low: the reading reported, m. Half the default minimum height above ground
 # (FailsafeConfig.min_height_agl, 0.3 m) and well inside the sensor's valid range (0.05 m up).
@@ -138,6 +152,9 @@ class SitlVehicle:
         self.armed, self.on_ground = False, True
         self.main, self.sub = PX4_MAIN_POSCTL, 0
         self.hold_target = np.array([xy[0], xy[1], ground])
+        self.home = self.hold_target.copy()  # ENU m: where it stood when armed
+        self.params = VehicleParams()
+        self._reply = None  # the message a command asked for, sent after its ACK
         self.hold_yaw = 0.0
         self.takeoff_alt = 0.0
         self.climb_z = 0.0
@@ -202,12 +219,23 @@ class SitlVehicle:
             if msg.target_system not in (0, self.system_id):
                 return
             self.stats.commands += 1
-            result = self._command(int(msg.command), msg, wall)
+            try:
+                result = self._command(int(msg.command), msg, wall)
+            except (ValueError, OverflowError):  # a NaN or huge parameter where an int goes
+                result, self._reply = MAV_RESULT_DENIED, None
             self.stats.command_log.append((wall, int(msg.command), int(result)))
             if int(msg.command) == 400 and self.armed and self.armed_wall is None:
                 self.armed_wall, self.armed_sim = wall, self.sim_time
             self.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(),
                                       msg.get_srcComponent())
+            reply, self._reply = self._reply, None
+            if reply is not None:
+                reply()
+        elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            if msg.target_system in (0, self.system_id):
+                for name, value, index in self.params.handle(msg):
+                    self.mav.param_value_send(name.encode(), value, MAV_PARAM_TYPE_REAL32,
+                                              len(self.params.specs), index)
         elif mtype == "SET_MODE":
             if msg.target_system in (0, self.system_id):
                 main, sub = px4_mode_of(int(msg.custom_mode))
@@ -218,6 +246,9 @@ class SitlVehicle:
     def _command(self, cmd: int, m, wall: float) -> int:
         if cmd == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
             if m.param1 >= 0.5:
+                if not self.armed and self.on_ground:
+                    p, _ = self._est()
+                    self.home = np.array([p[0], p[1], float(self.terrain.height(p[None, :2])[0])])
                 self.armed = True
                 return MAV_RESULT_ACCEPTED
             if self.on_ground or int(m.param2) == 21196:
@@ -229,7 +260,8 @@ class SitlVehicle:
                 return MAV_RESULT_DENIED
             p, _ = self._est()
             ground = float(self.terrain.height(p[None, :2])[0])
-            alt = float(m.param7) if math.isfinite(m.param7) else ground + 2.5
+            alt = (float(m.param7) if math.isfinite(m.param7)
+                   else ground + self.params["MIS_TAKEOFF_ALT"])
             if alt <= ground + 0.3:
                 return MAV_RESULT_DENIED
             self.takeoff_alt, self.climb_z = alt, float(p[2])
@@ -246,6 +278,15 @@ class SitlVehicle:
             if not int(m.param1) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return MAV_RESULT_UNSUPPORTED
             return self._mode_request(int(m.param2), int(m.param3), wall)
+        if cmd == 512:  # MAV_CMD_REQUEST_MESSAGE, param1 = the message id
+            senders = {MSG_AUTOPILOT_VERSION: self._send_version,
+                       MSG_HOME_POSITION: self._send_home,
+                       MSG_EXTENDED_SYS_STATE: self._send_extended_state}
+            self._reply = senders.get(int(m.param1)) if math.isfinite(m.param1) else None
+            return MAV_RESULT_ACCEPTED if self._reply is not None else MAV_RESULT_UNSUPPORTED
+        if cmd == 520:  # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+            self._reply = self._send_version
+            return MAV_RESULT_ACCEPTED
         return MAV_RESULT_UNSUPPORTED
 
     def _mode_request(self, main: int, sub: int, wall: float) -> int:
@@ -310,7 +351,7 @@ class SitlVehicle:
     def _tick(self, wall: float) -> None:
         link = self.link
         dt = link.dt
-        if self.main == PX4_MAIN_OFFBOARD and wall - self.sp_wall > OFFBOARD_LOSS_S:
+        if self.main == PX4_MAIN_OFFBOARD and wall - self.sp_wall > self.params["COM_OF_LOSS_T"]:
             # PX4 offboard loss: hold, then land.
             self._hold_here()
             self.failsafe_wall = wall
@@ -339,7 +380,7 @@ class SitlVehicle:
                                sp["v"] + sp["a"] * h, sp["a"], sp["yaw"])
             elif self.main == PX4_MAIN_AUTO and self.sub == PX4_SUB_LAND:
                 reading = link.sim.rangefinder_sensor()
-                rate = 0.1 if 0 <= reading < 0.3 else link.config.land_speed
+                rate = 0.1 if 0 <= reading < 0.3 else self.params["MPC_LAND_SPEED"]
                 self.land_z -= rate * dt
                 p = np.array([self.hold_target[0], self.hold_target[1], self.land_z])
                 ref = _one_row(p, np.array([0.0, 0.0, -rate]), zero, self.hold_yaw)
@@ -369,6 +410,30 @@ class SitlVehicle:
         # Sensors present/enabled/healthy: 3D gyro, accel, laser position (rangefinder).
         sensors = 0x1 | 0x2 | 0x4000
         self.mav.sys_status_send(sensors, sensors, sensors, 200, 12000, -1, -1, 0, 0, 0, 0, 0, 0)
+        self._send_extended_state()
+
+    def _send_extended_state(self) -> None:
+        if self.on_ground or not self.armed:
+            landed = MAV_LANDED_STATE_ON_GROUND
+        elif self.main == PX4_MAIN_AUTO and self.sub == PX4_SUB_TAKEOFF:
+            landed = MAV_LANDED_STATE_TAKEOFF
+        elif self.main == PX4_MAIN_AUTO and self.sub == PX4_SUB_LAND:
+            landed = MAV_LANDED_STATE_LANDING
+        else:
+            landed = MAV_LANDED_STATE_IN_AIR
+        self.mav.extended_sys_state_send(0, landed)  # vtol_state 0: MAV_VTOL_STATE_UNDEFINED
+
+    def _send_version(self) -> None:
+        no_hash = [0] * 8
+        self.mav.autopilot_version_send(CAPABILITIES, 0, 0, 0, 0, no_hash, no_hash, no_hash,
+                                        0, 0, self.system_id)
+
+    def _send_home(self) -> None:
+        x, y, z = (float(v) for v in enu_to_ned(self.home))
+        # No GPS: latitude and longitude 0; the altitude (mm) is the local height of home,
+        # so a client's "home altitude + MIS_TAKEOFF_ALT" takeoff lands where it should.
+        self.mav.home_position_send(0, 0, int(round(self.home[2] * 1000)), x, y, z,
+                                    [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
 
     def _send_fast(self) -> None:
         boot_ms = int(round(self.sim_time * 1000))
