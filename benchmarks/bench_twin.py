@@ -10,6 +10,7 @@ The real-time factors are interleaved over several rounds and the best round of 
 kept; the flights are timed in back-to-back pairs (see logging_overhead).
 
     .venv/bin/python benchmarks/bench_twin.py [--terrain hills] [--actions 20] [--pairs 16]
+        [--instructions 10]
 """
 
 from __future__ import annotations
@@ -122,6 +123,23 @@ def logging_overhead(steps: int, pairs: int, planner: str,
     return np.array(ratios), float(np.median(shares))
 
 
+def instructions(rerun: str, steps: int, out: str, planner: str) -> int:
+    """Instructions the `bopomdp fly` command's own process executes (valgrind callgrind:
+    a count, the same whatever else the machine does; the recorder's child process is not
+    traced, so this is the cost logging adds to the flight's process)."""
+    import re
+
+    argv = ["fly", "--steps", str(steps), "--planner", planner, "--seed", "3", "--out", out,
+            "--quiet", "--rerun", rerun]
+    done = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}.cg",
+                           sys.executable, "-m", "flight.cli", *argv],
+                          capture_output=True, text=True, check=False)
+    found = re.search(r"Collected : (\d+)", done.stderr)
+    if done.returncode != 0 or found is None:
+        raise SystemExit(f"valgrind run failed (status {done.returncode})")
+    return int(found.group(1))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--terrain", default="hills")
@@ -133,6 +151,9 @@ def main() -> None:
                          "default flight's)")
     ap.add_argument("--pairs", type=int, default=16,
                     help="flights with and without logging, timed back to back")
+    ap.add_argument("--instructions", type=int, default=0, metavar="STEPS",
+                    help="also count the instructions of a STEPS-step flight with and without "
+                         "logging under valgrind (about 2.5 min per 10 steps each)")
     ap.add_argument("--planner", default="bopomdp",
                     help="planner of that flight (default: the default flight's)")
     args = ap.parse_args()
@@ -165,6 +186,13 @@ def main() -> None:
               f"{q3:+.1f}%)   target <= +10%: {'met' if median <= 10 else 'NOT met'}")
     print(f"time inside the rerun recorder's calls on the flight's thread: {share * 100:.1f}% "
           f"of the logged flight's wall time")
+    if args.instructions:
+        with tempfile.TemporaryDirectory() as tmp:
+            count = {mode: instructions(mode, args.instructions, f"{tmp}/{mode}", args.planner)
+                     for mode in ("off", "file")}
+        print(f"instructions of the `bopomdp fly --steps {args.instructions}` process: "
+              f"{count['off'] / 1e9:.3f} G with --rerun off, {count['file'] / 1e9:.3f} G "
+              f"writing flight.rrd ({(count['file'] / count['off'] - 1) * 100:+.2f}%)")
 
 if __name__ == "__main__":
     main()

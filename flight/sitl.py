@@ -17,7 +17,8 @@ commander:
   ground where the vehicle stood when armed, or stands; latitude and longitude 0: no GPS;
   altitude its local height).
 - EXTENDED_SYS_STATE (landed state) at 1 Hz; the parameter protocol for the PX4 parameters
-  the vehicle obeys (flight.sitl_params: MIS_TAKEOFF_ALT, COM_OF_LOSS_T, MPC_LAND_SPEED).
+  the vehicle obeys (flight.sitl_params: MIS_TAKEOFF_ALT, COM_OF_LOSS_T, MPC_LAND_SPEED); the
+  mission protocol's download and clear (no mission is held; uploads are refused).
 These are what MAVSDK asks for on connecting and to fly (README: examples/mavsdk_fly.py).
 - SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) with PX4's offboard rules: OFFBOARD is
   refused unless setpoints arrived within the last 0.5 s; in OFFBOARD, COM_OF_LOSS_T (1 s
@@ -73,6 +74,7 @@ MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 = 2, 12
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE = 3, 4
 MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
 MAV_RESULT_UNSUPPORTED = 3
+MAV_MISSION_ACCEPTED, MAV_MISSION_UNSUPPORTED = 0, 3
 MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR = 1, 2
 MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 3, 4
 MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION, MSG_EXTENDED_SYS_STATE = 148, 242, 245
@@ -236,12 +238,28 @@ class SitlVehicle:
                 for name, value, index in self.params.handle(msg):
                     self.mav.param_value_send(name.encode(), value, MAV_PARAM_TYPE_REAL32,
                                               len(self.params.specs), index)
+        elif mtype in ("MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_CLEAR_ALL"):
+            if msg.target_system in (0, self.system_id):
+                self._mission(msg)
         elif mtype == "SET_MODE":
             if msg.target_system in (0, self.system_id):
                 main, sub = px4_mode_of(int(msg.custom_mode))
                 self._mode_request(main, sub, wall)
         elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
             self._setpoint(msg, wall)
+
+    def _mission(self, m) -> None:
+        """The mission protocol, for ground stations that read the plan on connecting: the
+        vehicle holds no mission (MISSION_COUNT 0), refuses uploads (MISSION_ACK
+        UNSUPPORTED: it flies offboard setpoints only) and accepts a clear."""
+        kind = getattr(m, "mission_type", 0)
+        to = (m.get_srcSystem(), m.get_srcComponent())
+        if m.get_type() == "MISSION_REQUEST_LIST":
+            self.mav.mission_count_send(*to, 0, kind)
+        else:
+            result = MAV_MISSION_UNSUPPORTED if m.get_type() == "MISSION_COUNT" \
+                else MAV_MISSION_ACCEPTED
+            self.mav.mission_ack_send(*to, result, kind)
 
     def _command(self, cmd: int, m, wall: float) -> int:
         if cmd == 400:  # MAV_CMD_COMPONENT_ARM_DISARM

@@ -109,6 +109,18 @@ def test_parameter_list_read_and_set(gcs):
     assert set(_params(gcs, 1)) == {PARAMS[1].name}
 
 
+def test_mission_download_finds_no_mission_and_uploads_are_refused(gcs):
+    gcs.mav.mission_request_list_send(1, 1, 0)
+    count = gcs.recv_match(type="MISSION_COUNT", blocking=True, timeout=3.0)
+    assert count is not None and count.count == 0
+    gcs.mav.mission_count_send(1, 1, 3, 0)  # an upload of 3 items
+    ack = gcs.recv_match(type="MISSION_ACK", blocking=True, timeout=3.0)
+    assert ack is not None and ack.type == 3  # MAV_MISSION_UNSUPPORTED
+    gcs.mav.mission_clear_all_send(1, 1, 0)
+    ack = gcs.recv_match(type="MISSION_ACK", blocking=True, timeout=3.0)
+    assert ack is not None and ack.type == 0  # MAV_MISSION_ACCEPTED
+
+
 def _landed_state(conn) -> int:
     m = conn.recv_match(type="EXTENDED_SYS_STATE", blocking=True, timeout=3.0)
     assert m is not None, "no EXTENDED_SYS_STATE"
