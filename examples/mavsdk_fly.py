@@ -7,9 +7,9 @@ vehicle, then run this (it exits 0 only if every step succeeded):
     bopomdp sitl --terrain hills --port 14540 &
     python examples/mavsdk_fly.py 14540
 
-It connects as a ground station, sets MIS_TAKEOFF_ALT, arms, takes off, flies a 1 m square
-in OFFBOARD with position setpoints (MAVSDK streams them at 20 Hz), leaves OFFBOARD, lands
-and waits for the vehicle to disarm on touchdown.
+It connects as a ground station, sets two telemetry rates and MIS_TAKEOFF_ALT, arms, takes
+off, flies a 1 m square in OFFBOARD with position setpoints (MAVSDK streams them at 20 Hz),
+leaves OFFBOARD, lands and waits for the vehicle to disarm on touchdown.
 """
 
 import asyncio
@@ -36,6 +36,8 @@ async def fly(port: int) -> int:
         telemetry, action = TelemetryAsync(system), ActionAsync(system)
         offboard = OffboardAsync(system)
         print("connected, autopilot", await system.autopilot_type())
+        await telemetry.set_rate_position_velocity_ned(10.0)  # SET_MESSAGE_INTERVAL
+        await telemetry.set_rate_landed_state(2.0)
         await action.set_takeoff_altitude(TAKEOFF_ALT_M)
         await action.arm()
         await action.takeoff()

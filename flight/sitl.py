@@ -11,14 +11,16 @@ commander:
 - COMMAND_LONG: COMPONENT_ARM_DISARM (400), NAV_TAKEOFF (22, param7 = target altitude, local
   z up, m; no GPS here; NaN: MIS_TAKEOFF_ALT above the ground), NAV_LAND (21), DO_SET_MODE
   (176), REQUEST_MESSAGE (512) for AUTOPILOT_VERSION, HOME_POSITION and EXTENDED_SYS_STATE,
-  REQUEST_AUTOPILOT_CAPABILITIES (520); SET_MODE; every command is answered with COMMAND_ACK
-  (unknown ones MAV_RESULT_UNSUPPORTED; SET_MESSAGE_INTERVAL too: the rates are fixed),
-  a requested message follows its ACK. HOME_POSITION is local only (x, y, z NED of the
+  REQUEST_AUTOPILOT_CAPABILITIES (520), SET_MESSAGE_INTERVAL (511) and GET_MESSAGE_INTERVAL
+  (510) for the telemetry streams (flight.sitl_rates; the heartbeat stays at 1 Hz); SET_MODE;
+  every command is answered with COMMAND_ACK (unknown ones MAV_RESULT_UNSUPPORTED), a
+  requested message follows its ACK. HOME_POSITION is local only (x, y, z NED of the
   ground where the vehicle stood when armed, or stands; latitude and longitude 0: no GPS;
   altitude its local height).
-- EXTENDED_SYS_STATE (landed state) at 1 Hz; the parameter protocol for the PX4 parameters
-  the vehicle obeys (flight.sitl_params: MIS_TAKEOFF_ALT, COM_OF_LOSS_T, MPC_LAND_SPEED); the
-  mission protocol's download and clear (no mission is held; uploads are refused).
+- EXTENDED_SYS_STATE (landed state) at 1 Hz wall, like SYS_STATUS; the parameter protocol
+  for the PX4 parameters the vehicle obeys (flight.sitl_params: MIS_TAKEOFF_ALT,
+  COM_OF_LOSS_T, MPC_LAND_SPEED); the mission protocol's download and clear (no mission is
+  held; uploads are refused).
 These are what MAVSDK asks for on connecting and to fly (README: examples/mavsdk_fly.py).
 - SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) with PX4's offboard rules: OFFBOARD is
   refused unless setpoints arrived within the last 0.5 s; in OFFBOARD, COM_OF_LOSS_T (1 s
@@ -66,6 +68,7 @@ from flight.mavlink_link import (  # noqa: E402
     yaw_ned_to_enu,
 )
 from flight.sitl_params import MAV_PARAM_TYPE_REAL32, VehicleParams  # noqa: E402
+from flight.sitl_rates import MessageRates  # noqa: E402
 from twin.controller import Reference, hold_reference  # noqa: E402
 from twin.estimator import quat_yaw  # noqa: E402
 from twin.rangefinder import apply_sensor_model  # noqa: E402
@@ -78,6 +81,9 @@ MAV_MISSION_ACCEPTED, MAV_MISSION_UNSUPPORTED = 0, 3
 MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR = 1, 2
 MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 3, 4
 MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION, MSG_EXTENDED_SYS_STATE = 148, 242, 245
+MSG_SYS_STATUS, MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_DISTANCE_SENSOR = 1, 30, 32, 132
+FAST_STREAM_S = 0.04  # LOCAL_POSITION_NED, ATTITUDE, DISTANCE_SENSOR: 25 Hz of sim time
+SLOW_STREAM_S = 1.0  # SYS_STATUS, EXTENDED_SYS_STATE: 1 Hz wall, as the heartbeat
 # AUTOPILOT_VERSION capabilities: PARAM_FLOAT (2), SET_POSITION_TARGET_LOCAL_NED (128),
 # MAVLINK2 (8192).
 CAPABILITIES = 2 | 128 | 8192
@@ -178,8 +184,13 @@ class SitlVehicle:
         self.armed_wall: float | None = None
         self.armed_sim: float | None = None
         self._last_cm = 0
-        self._tick_n = 0
         self._next_1hz = -math.inf
+        # SET_MESSAGE_INTERVAL: the fast streams on the sim clock (no faster than a control
+        # tick), the slow ones on the wall clock; the heartbeat stays at 1 Hz wall.
+        self.fast_rates = MessageRates({m: FAST_STREAM_S for m in (
+            MSG_LOCAL_POSITION_NED, MSG_ATTITUDE, MSG_DISTANCE_SENSOR)}, self.link.dt)
+        self.slow_rates = MessageRates({MSG_SYS_STATUS: SLOW_STREAM_S,
+                                        MSG_EXTENDED_SYS_STATE: SLOW_STREAM_S}, 0.05)
         rf = self.link.config.rangefinder
         self._min_cm, self._max_cm = int(round(rf.min_range * 100)), int(round(rf.max_range * 100))
 
@@ -302,6 +313,17 @@ class SitlVehicle:
                        MSG_EXTENDED_SYS_STATE: self._send_extended_state}
             self._reply = senders.get(int(m.param1)) if math.isfinite(m.param1) else None
             return MAV_RESULT_ACCEPTED if self._reply is not None else MAV_RESULT_UNSUPPORTED
+        if cmd in (510, 511):  # MAV_CMD_GET_MESSAGE_INTERVAL, MAV_CMD_SET_MESSAGE_INTERVAL
+            msg_id = int(m.param1)
+            rates = self.fast_rates if msg_id in self.fast_rates else self.slow_rates
+            if cmd == 510:  # answered by MESSAGE_INTERVAL (0: not a stream here)
+                self._reply = lambda: self.mav.message_interval_send(msg_id,
+                                                                     rates.get_us(msg_id))
+                return MAV_RESULT_ACCEPTED
+            if msg_id not in rates:
+                return MAV_RESULT_UNSUPPORTED  # not a stream here (the heartbeat: fixed)
+            rates.set_us(msg_id, m.param2)  # ValueError (NaN, -2, ...): denied by handle()
+            return MAV_RESULT_ACCEPTED
         if cmd == 520:  # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
             self._reply = self._send_version
             return MAV_RESULT_ACCEPTED
@@ -363,8 +385,15 @@ class SitlVehicle:
         while self.sim_time + 0.5 * self.link.dt < target and time.perf_counter() < t_stop:
             self._tick(wall)
         if wall >= self._next_1hz:
-            self._send_slow(wall)
+            self._send_heartbeat(wall)
             self._next_1hz = wall + 1.0
+        if self.slow_rates.due(MSG_SYS_STATUS, wall):
+            # Sensors present/enabled/healthy: 3D gyro, accel, laser position (rangefinder).
+            sensors = 0x1 | 0x2 | 0x4000
+            self.mav.sys_status_send(sensors, sensors, sensors, 200, 12000, -1, -1, 0, 0, 0, 0,
+                                     0, 0)
+        if self.slow_rates.due(MSG_EXTENDED_SYS_STATE, wall):
+            self._send_extended_state()
 
     def _tick(self, wall: float) -> None:
         link = self.link
@@ -409,12 +438,10 @@ class SitlVehicle:
                 self.touch = self.touch + 1 if link.sim.data.ncon > 0 else 0
                 if self.touch * dt >= 0.2:
                     self.on_ground, self.armed, self.touch = True, False, 0
-        self._tick_n += 1
-        if self._tick_n % 2 == 0:
-            self._send_fast()
+        self._send_streams()
 
     # --- messages out -----------------------------------------------------------------------
-    def _send_slow(self, wall: float = 0.0) -> None:
+    def _send_heartbeat(self, wall: float) -> None:
         base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if self.armed
                                                     else 0)
         state = MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
@@ -425,10 +452,6 @@ class SitlVehicle:
         if not silenced:
             self.mav.heartbeat_send(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base,
                                     self.custom_mode, state)
-        # Sensors present/enabled/healthy: 3D gyro, accel, laser position (rangefinder).
-        sensors = 0x1 | 0x2 | 0x4000
-        self.mav.sys_status_send(sensors, sensors, sensors, 200, 12000, -1, -1, 0, 0, 0, 0, 0, 0)
-        self._send_extended_state()
 
     def _send_extended_state(self) -> None:
         if self.on_ground or not self.armed:
@@ -453,17 +476,22 @@ class SitlVehicle:
         self.mav.home_position_send(0, 0, int(round(self.home[2] * 1000)), x, y, z,
                                     [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
 
-    def _send_fast(self) -> None:
-        boot_ms = int(round(self.sim_time * 1000))
-        p, v = self._est()
-        pn, vn = enu_to_ned(p), enu_to_ned(v)
-        self.mav.local_position_ned_send(boot_ms, *(float(x) for x in pn),
-                                         *(float(x) for x in vn))
-        q_ned = quat_enu_to_ned(self.link._q_est)
-        roll, pitch, yaw = quat_to_euler(q_ned)
-        g = self.link._gyro  # body FLU rad/s -> FRD: (x, -y, -z)
-        self.mav.attitude_send(boot_ms, roll, pitch, yaw, float(g[0]), float(-g[1]),
-                               float(-g[2]))
+    def _send_streams(self) -> None:
+        """The fast streams that are due after this tick (self.fast_rates)."""
+        now, rates = self.sim_time, self.fast_rates
+        boot_ms = int(round(now * 1000))
+        if rates.due(MSG_LOCAL_POSITION_NED, now):
+            p, v = self._est()
+            pn, vn = enu_to_ned(p), enu_to_ned(v)
+            self.mav.local_position_ned_send(boot_ms, *(float(x) for x in pn),
+                                             *(float(x) for x in vn))
+        if rates.due(MSG_ATTITUDE, now):
+            roll, pitch, yaw = quat_to_euler(quat_enu_to_ned(self.link._q_est))
+            g = self.link._gyro  # body FLU rad/s -> FRD: (x, -y, -z)
+            self.mav.attitude_send(boot_ms, roll, pitch, yaw, float(g[0]), float(-g[1]),
+                                   float(-g[2]))
+        if not rates.due(MSG_DISTANCE_SENSOR, now):
+            return
         cm, quality = self._range_cm()
         if self.range_fault_wall is None and self._fault_active():
             self.stats.range_fault_wall = self.range_fault_wall = time.monotonic()

@@ -1,8 +1,9 @@
 """What a ground station or SDK asks of `bopomdp sitl` on connecting and to fly it, over real
 UDP, with pymavlink as the ground station: the requests MAVSDK 4.1 was seen to send
 (REQUEST_MESSAGE for AUTOPILOT_VERSION and HOME_POSITION, REQUEST_AUTOPILOT_CAPABILITIES,
-SET_MESSAGE_INTERVAL, the parameter protocol, NAV_TAKEOFF with NaN parameters), and the
-answers each must get. examples/mavsdk_fly.py flies the same vehicle with MAVSDK itself.
+SET_MESSAGE_INTERVAL, the parameter protocol, NAV_TAKEOFF with NaN parameters) and the
+mission download ground stations make, and the answers each must get.
+examples/mavsdk_fly.py flies the same vehicle with MAVSDK itself.
 """
 
 from __future__ import annotations
@@ -83,7 +84,9 @@ def test_autopilot_version_on_request(gcs):
 
 
 def test_unsupported_requests_are_refused_not_ignored(gcs):
-    assert _command(gcs, 511, 245, 100000)[0] == MAV_RESULT_UNSUPPORTED  # rates are fixed
+    assert _command(gcs, 511, 0, 100000)[0] == MAV_RESULT_UNSUPPORTED  # heartbeat: 1 Hz
+    assert _command(gcs, 511, 33, 100000)[0] == MAV_RESULT_UNSUPPORTED  # not a stream here
+    assert _command(gcs, 511, 32, -5)[0] == MAV_RESULT_DENIED  # not an interval
     assert _command(gcs, 512, 33)[0] == MAV_RESULT_UNSUPPORTED  # GLOBAL_POSITION_INT: no GPS
     assert _command(gcs, 31000)[0] == MAV_RESULT_UNSUPPORTED  # no such command
     # A NaN where an integer goes is denied, and the vehicle keeps serving.
@@ -119,6 +122,40 @@ def test_mission_download_finds_no_mission_and_uploads_are_refused(gcs):
     gcs.mav.mission_clear_all_send(1, 1, 0)
     ack = gcs.recv_match(type="MISSION_ACK", blocking=True, timeout=3.0)
     assert ack is not None and ack.type == 0  # MAV_MISSION_ACCEPTED
+
+
+def _boot_ms_gaps(conn, mtype: str, n: int) -> list[int]:
+    """Gaps (ms of sim time) between the next n+1 messages of type mtype."""
+    stamps = []
+    deadline = time.monotonic() + 10
+    while len(stamps) <= n and time.monotonic() < deadline:
+        m = conn.recv_match(type=mtype, blocking=True, timeout=1.0)
+        if m is not None:
+            stamps.append(m.time_boot_ms)
+    return list(np.diff(stamps))
+
+
+def test_message_intervals_are_set_read_and_restored(gcs):
+    # The default: 25 Hz of sim time, every other 50 Hz control tick.
+    assert set(_boot_ms_gaps(gcs, "LOCAL_POSITION_NED", 10)) == {40}
+    assert _command(gcs, 511, 32, 200_000)[0] == MAV_RESULT_ACCEPTED  # 5 Hz
+    _, reply = _command(gcs, 510, 32, reply="MESSAGE_INTERVAL")
+    assert reply.message_id == 32 and reply.interval_us == 200_000
+    gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)  # the switch-over
+    assert set(_boot_ms_gaps(gcs, "LOCAL_POSITION_NED", 5)) == {200}
+    # 50 ms on the 20 ms tick: every 2 or 3 ticks, keeping the average.
+    assert _command(gcs, 511, 132, 50_000)[0] == MAV_RESULT_ACCEPTED
+    gaps = _boot_ms_gaps(gcs, "DISTANCE_SENSOR", 21)[1:]
+    assert set(gaps) <= {40, 60} and np.mean(gaps) == pytest.approx(50, abs=2)
+    assert _command(gcs, 511, 30, -1)[0] == MAV_RESULT_ACCEPTED  # ATTITUDE off
+    gcs.recv_match(type="ATTITUDE", blocking=True, timeout=0.2)  # one may be on its way
+    assert gcs.recv_match(type="ATTITUDE", blocking=True, timeout=1.0) is None
+    assert _command(gcs, 510, 30, reply="MESSAGE_INTERVAL")[1].interval_us == -1
+    for msg_id in (30, 32, 132):  # defaults back, for the tests that follow
+        assert _command(gcs, 511, msg_id, 0)[0] == MAV_RESULT_ACCEPTED
+    gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
+    assert set(_boot_ms_gaps(gcs, "LOCAL_POSITION_NED", 10)) == {40}
+    assert _command(gcs, 510, 33, reply="MESSAGE_INTERVAL")[1].interval_us == 0  # no stream
 
 
 def _landed_state(conn) -> int:
