@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import functools
 import os
-import pickle
 import sys
 import time
 import types
@@ -148,11 +147,11 @@ class _Logger:
                                                        triangle_indices=faces,
                                                        vertex_colors=colours), static=True)
 
-    def grid(self, xs: np.ndarray, ys: np.ndarray, truth: np.ndarray,
+    def grid(self, xs: np.ndarray, ys: np.ndarray, pts: np.ndarray, truth: np.ndarray,
              grad_truth: np.ndarray) -> None:
-        """The belief's map grid (n x n over xs, ys) and the ground truth on it, once."""
-        gx, gy = np.meshgrid(xs, ys)
-        self._grid = (xs, ys, np.column_stack([gx.ravel(), gy.ravel()]), truth, grad_truth)
+        """The belief's map grid (pts: n x n points over xs, ys) and the ground truth on it,
+        once."""
+        self._grid = (xs, ys, pts, truth, grad_truth)
 
     def belief_reset(self, kernel, noise_var: float, prior_mean: float,
                      jitter_max: float) -> None:
@@ -379,8 +378,8 @@ class FlightRecorder:
         self.config = config
         self.altitude = float(altitude)
         self._proc = None
-        self._grid: bool | None = None  # the map grid was sent to the child
-        self._sent = (np.zeros((0, 2)), np.zeros(0), b"")  # the child's belief
+        self._grid_sent = False
+        self._copy: tuple | None = None  # (gp, epoch, n) the child's copy of the belief holds
         if config.mode == "off":
             if process is not None:
                 process.stop()
@@ -483,31 +482,28 @@ class FlightRecorder:
         """The belief mean as a surface coloured by std, std and |error| as images, and RMSE,
         WRMSE and MNLL (planner.metrics) on the same grid. The child keeps its own copy of
         the belief, so this sends only the observations added since the last step (all of
-        them, with the hyper-parameters, when the copy must start again): the flight's
-        thread does no grid query at all."""
+        them, with the hyper-parameters, when the copy must start again, by the rule of
+        planner.gp.PosteriorCache: another GP, or its `epoch` changed by a refit or a
+        truncate): the flight's thread does no grid query at all."""
         if not self.enabled:
             return
-        if self._grid is None:
+        if not self._grid_sent:
             n = self.config.grid
-            xs = np.linspace(*terrain.x_range, n)
-            ys = np.linspace(*terrain.y_range, n)
-            gx, gy = np.meshgrid(xs, ys)
-            pts = np.column_stack([gx.ravel(), gy.ravel()])
-            self._send("grid", xs, ys, np.array(terrain.height(pts), dtype=float),
+            pts = terrain.grid(n)
+            self._send("grid", np.linspace(*terrain.x_range, n),
+                       np.linspace(*terrain.y_range, n), pts,
+                       np.array(terrain.height(pts), dtype=float),
                        np.array(terrain.gradient(pts), dtype=float))
-            self._grid = True
-        X, y = gp.X, gp.y
-        hyper = pickle.dumps((gp.kernel, gp.noise_var, gp.prior_mean, gp.jitter_max))
-        sent_X, sent_y, sent_hyper = self._sent
-        k = len(sent_y)
-        # A refit changes the hyper-parameters; a truncate-and-regrow may change old rows.
-        if (hyper != sent_hyper or len(y) < k or not np.array_equal(X[:k], sent_X)
-                or not np.array_equal(y[:k], sent_y)):
+            self._grid_sent = True
+        held = self._copy
+        current = (held is not None and held[0] is gp and held[1] == gp.epoch
+                   and gp.n >= held[2])
+        if not current:
             self._send("belief_reset", gp.kernel, gp.noise_var, gp.prior_mean,
                        gp.jitter_max)
-            k = 0
-        self._send("belief", int(step), np.array(X[k:]), np.array(y[k:]))
-        self._sent = (np.array(X), np.array(y), hyper)
+        k = held[2] if current else 0
+        self._send("belief", int(step), np.array(gp.X[k:]), np.array(gp.y[k:]))
+        self._copy = (gp, gp.epoch, gp.n)
 
     def vehicle(self, sim_time: np.ndarray | float, est_position: np.ndarray,
                 est_quat_wxyz: np.ndarray, true_position: np.ndarray | None = None,
