@@ -57,13 +57,18 @@ def raw_rtf(model: mujoco.MjModel, altitude: float, n_steps: int) -> float:
     return n_steps * model.opt.timestep / (time.perf_counter() - wall0)
 
 
+def fly_argv(rerun: str, steps: int, out: str, planner: str) -> list[str]:
+    """`bopomdp fly` on the twin (terrain, kernel, depth: defaults), seed 3."""
+    return ["fly", "--steps", str(steps), "--planner", planner, "--seed", "3", "--out", out,
+            "--quiet", "--rerun", rerun]
+
+
 def mission_wall_time(rerun: str, steps: int, out: str, planner: str,
                       command: bool = False) -> float:
-    """Wall seconds of one `bopomdp fly` on the twin (terrain, kernel, depth: defaults): in
-    this process (warm: nothing left to import), or with command=True the whole command in a
-    new process, start to exit, as a user runs it."""
-    argv = ["fly", "--steps", str(steps), "--planner", planner, "--seed", "3", "--out", out,
-            "--quiet", "--rerun", rerun]
+    """Wall seconds of one `bopomdp fly` (fly_argv): in this process (warm: nothing left to
+    import), or with command=True the whole command in a new process, start to exit, as a
+    user runs it."""
+    argv = fly_argv(rerun, steps, out, planner)
     t0 = time.perf_counter()
     if command:
         status = subprocess.run([sys.executable, "-m", "flight.cli", *argv],
@@ -129,8 +134,7 @@ def instructions(rerun: str, steps: int, out: str, planner: str) -> int:
     traced, so this is the cost logging adds to the flight's process)."""
     import re
 
-    argv = ["fly", "--steps", str(steps), "--planner", planner, "--seed", "3", "--out", out,
-            "--quiet", "--rerun", rerun]
+    argv = fly_argv(rerun, steps, out, planner)
     done = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}.cg",
                            sys.executable, "-m", "flight.cli", *argv],
                           capture_output=True, text=True, check=False)

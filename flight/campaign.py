@@ -128,7 +128,7 @@ def run_one(fault: FaultSpec | None, seed: int, steps: int, iterations: int, dep
         run_mission,
         terrain_stream,
     )
-    from flight.twin_link import make_twin_link
+    from flight.twin_link import mission_twin_link
     from twin.models.terrain_gen import make_terrain
     from twin.sim import SimDivergence
 
@@ -136,8 +136,7 @@ def run_one(fault: FaultSpec | None, seed: int, steps: int, iterations: int, dep
     terrain = make_terrain(config.terrain, terrain_stream(seed), config.terrain_size)
     start_rng, planner_rng, sensor_rng = mission_streams(seed, 0, planner_index(config.planner))
     planner = build_planner(config, planner_rng)
-    link = make_twin_link(terrain, config.altitude, sensor_rng, range_sigma=config.noise_std,
-                          speed=config.speed, faults=(fault,) if fault else ())
+    link = mission_twin_link(terrain, config, sensor_rng, (fault,) if fault else ())
     watch = _Watch(link, terrain)
     out = Path(tempfile.mkdtemp(prefix="run-", dir=work_dir))
     status, rejected, rmse = "crashed", 0, math.nan

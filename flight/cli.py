@@ -218,22 +218,20 @@ def _make_link(kind: str, terrain, config, rng: np.random.Generator, faults=()):
 
         return KinematicLink(terrain, config.noise_std, rng, speed=config.speed)
     try:
-        from flight.twin_link import make_twin_link
+        from flight.twin_link import mission_twin_link
     except ImportError as exc:
         raise UsageError(f"the MuJoCo twin link is not available ({exc}); "
                          f"use --link kinematic") from None
-    # One home for the sensor noise and the speed: the mission config (the belief's
-    # noise_var defaults to noise_std^2, so the GP knows the sensor it is fed by).
-    return make_twin_link(terrain, config.altitude, rng, range_sigma=config.noise_std,
-                          speed=config.speed, faults=tuple(faults))
+    return mission_twin_link(terrain, config, rng, faults)
 
 
 def _fly(args: argparse.Namespace) -> int:
-    from flight.viz import RecorderProcess
+    from flight.viz import MODES, RecorderProcess
 
     # The recorder's process starts first, so that its imports (rerun, matplotlib, the GP)
     # run beside this process's own (MuJoCo, the planner) and the twin's build.
-    process = RecorderProcess() if args.rerun[0] in ("file", "spawn", "connect") else None
+    mode = args.rerun[0]
+    process = RecorderProcess() if mode in MODES and mode != "off" else None
     try:
         return _fly_with(args, process)
     finally:

@@ -485,6 +485,15 @@ _FLAT_OPTIONS = {
 }
 
 
+def mission_twin_link(terrain: Terrain, config, rng: np.random.Generator,
+                      faults=()) -> TwinLink:
+    """The twin for a mission `config` (flight.mission.MissionConfig): one home for the
+    sensor noise and the speed, the config (the belief's noise_var defaults to
+    noise_std^2, so the GP knows the sensor it is fed by)."""
+    return make_twin_link(terrain, config.altitude, rng, range_sigma=config.noise_std,
+                          speed=config.speed, faults=tuple(faults))
+
+
 def make_twin_link(terrain: Terrain, altitude: float, rng: np.random.Generator,
                    **options: object) -> TwinLink:
     """The CLI's entry point: a `TwinLink` over `terrain` at `altitude` (m).
