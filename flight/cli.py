@@ -27,13 +27,13 @@ from flight.experiments.config import (
 )
 from flight.experiments.executors import EXECUTORS
 from flight.links.protocol import LinkError
-from flight.mission.config import HYPER_MODES
+from flight.mission.config import HYPER_MODES, LEARNING_FLAGS
 from flight.mission.config import MissionConfig as M
 from flight.output.recorder import MODES
 from planner.hyper import MEAN_MODELS
 from planner.kernels import KERNELS
 from planner.planners import PLANNERS
-from planner.reward import SIGMA_READINGS
+from planner.reward import REWARD_UNITS, SIGMA_READINGS
 from twin.faults import describe_faults
 from twin.models.terrain_gen import GENERATORS
 from twin.sitl.link_faults import RANGE_FAULTS
@@ -80,12 +80,6 @@ def _link_kind(text: str) -> str:
     return text
 
 
-def learning_flags(args: argparse.Namespace) -> dict[str, object]:
-    """The belief-learning and terrain-scale flags as MissionConfig keys (None: not given)."""
-    return dict(hyper=args.hyper, mean_model=args.mean_model, refit_every=args.refit_every,
-                terrain_scale=args.terrain_scale)
-
-
 def _mission_flags(p: argparse.ArgumentParser, steps: int, kappa: float, terrain: str) -> None:
     """The mission flags fly and experiment share; defaults as each command takes them."""
     p.add_argument("--terrain", default=None, metavar="NAME|FILE",
@@ -110,6 +104,10 @@ def _mission_flags(p: argparse.ArgumentParser, steps: int, kappa: float, terrain
     p.add_argument("--mean-model", choices=MEAN_MODELS, default=None,
                    help=f"a learned belief's prior mean (default {M.mean_model}: a constant "
                         f"with a prior at --config's prior_mean; planner/hyper.py)")
+    p.add_argument("--reward-units", choices=REWARD_UNITS, default=None,
+                   help=f"the reward's units: kernel (slopes and sigma in the belief "
+                        f"kernel's units, the paper's sum under its fixed kernel) or paper "
+                        f"(metres as they are) (default {M.reward_units})")
     p.add_argument("--refit-every", type=int, default=None, metavar="N",
                    help=f"refit a learned belief every N steps (default {M.refit_every})")
     p.add_argument("--config", default=None, metavar="TOML",
@@ -316,7 +314,7 @@ def _dispatch(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         flags = dict(terrain=args.terrain, terrain_size=args.terrain_size,
                      planner=args.planner, steps=args.steps, depth=args.depth,
                      kappa=args.kappa, kernel=args.kernel, seed=args.seed,
-                     **learning_flags(args))
+                     **{key: getattr(args, key) for key in LEARNING_FLAGS})
         return fly.run(args, flags, _signing_key(args.signing_key))
     if args.command == "experiment":
         from flight.commands import experiment

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.gp import GaussianProcess, Posterior
-from planner.reward import check_reward_options, point_rewards
+from planner.reward import check_reward_options, point_rewards, reward_units
 
 FANTASIES = ("mean", "sample")
 
@@ -69,14 +69,16 @@ class PathBelief:
 class Lookahead:
     """The root belief of one planning step and the fantasies of its tree search.
 
-    gp: the belief (read, never modified). kappa, kind, sigma: the reward (planner.reward).
+    gp: the belief (read, never modified). kappa, kind, sigma, units: the reward
+    (planner.reward; units "paper" or "kernel", the latter read from gp's kernel).
     fantasy: "mean" (observations equal to the posterior mean) or "sample" (drawn from the
     posterior with the Generator given to `step`).
     """
 
     def __init__(self, gp: GaussianProcess, kappa: float, kind: str = "bopomdp",
-                 sigma: str = "std", fantasy: str = "mean") -> None:
+                 sigma: str = "std", fantasy: str = "mean", units: str = "paper") -> None:
         check_reward_options(kind, sigma)
+        self.units = reward_units(gp.kernel, units, sigma)
         if fantasy not in FANTASIES:
             raise ValueError(f"fantasy must be one of {', '.join(FANTASIES)}, got {fantasy!r}")
         self.gp = gp
@@ -177,7 +179,8 @@ class Lookahead:
         """The reward of flying `block` from `path` (Eq. traj_val_belief under the fantasy
         belief), and the path extended by the block's fantasy (None when extend=False)."""
         mean, var, grad, A = self._condition(path, block)
-        reward = float(np.sum(point_rewards(mean, var, grad, self.kappa, self.kind, self.sigma)))
+        reward = float(np.sum(point_rewards(mean, var, grad, self.kappa, self.kind, self.sigma,
+                                          self.units)))
         if not extend:
             return reward, None
         m = len(mean)

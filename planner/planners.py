@@ -19,7 +19,7 @@ from planner.actions import Action, ActionSet, Pose
 from planner.gp import GaussianProcess
 from planner.lookahead import FANTASIES, Lookahead
 from planner.mcts import CHOICES, MCTS, exhaustive_values
-from planner.reward import SIGMA_READINGS
+from planner.reward import REWARD_UNITS, SIGMA_READINGS
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,7 @@ class PlannerConfig:
     fantasy: "mean" or "sample", the observations assumed inside the tree.
     discount: gamma per action. kappa_mc: UCT exploration weight (planner/mcts.py).
     choose: how MCTS picks its answer: "reward", "mean" or "visits".
+    units: the rewards' units, "paper" or "kernel" (planner/reward.py).
     """
 
     kappa: float = 5.0
@@ -42,6 +43,7 @@ class PlannerConfig:
     discount: float = 1.0
     kappa_mc: float = 1 / np.sqrt(2)
     choose: str = "reward"
+    units: str = "paper"
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.kappa) and self.kappa >= 0):
@@ -52,6 +54,9 @@ class PlannerConfig:
             raise ValueError(f"fantasy must be 'mean' or 'sample', got {self.fantasy!r}")
         if self.choose not in CHOICES:
             raise ValueError(f"choose must be one of {', '.join(CHOICES)}, got {self.choose!r}")
+        if self.units not in REWARD_UNITS:
+            raise ValueError(f"units must be one of {', '.join(REWARD_UNITS)}, got "
+                             f"{self.units!r}")
         MCTS(self.depth, self.iterations, self.kappa_mc, self.discount, self.choose)  # validates
 
     def to_dict(self) -> dict:
@@ -109,7 +114,8 @@ class MyopicPlanner(_Base):
     kind = "bopomdp"
 
     def _choose(self, belief, pose, actions):
-        look = Lookahead(belief, self.config.kappa, self.kind, self.config.sigma, "mean")
+        look = Lookahead(belief, self.config.kappa, self.kind, self.config.sigma, "mean",
+                         self.config.units)
         offered = actions.actions(pose)
         blocks = look.blocks([(a.index,) for a in offered], [a.points for a in offered])
         values = [look.step(look.root, b, extend=False)[0] for b in blocks]
@@ -131,7 +137,7 @@ class TreePlanner(_Base):
 
     def _choose(self, belief, pose, actions):
         c = self.config
-        look = Lookahead(belief, c.kappa, self.kind, c.sigma, c.fantasy)
+        look = Lookahead(belief, c.kappa, self.kind, c.sigma, c.fantasy, c.units)
         search = MCTS(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
         result = search.search(look, pose, actions, self.rng)
         children = list(result.children)
@@ -154,7 +160,7 @@ class ExhaustivePlanner(_Base):
 
     def _choose(self, belief, pose, actions):
         c = self.config
-        look = Lookahead(belief, c.kappa, "bopomdp", c.sigma, c.fantasy)
+        look = Lookahead(belief, c.kappa, "bopomdp", c.sigma, c.fantasy, c.units)
         pairs = exhaustive_values(look, pose, actions, c.depth, c.discount, self.rng)
         values = [v for _, v in pairs]
         return [a for a, _ in pairs], values, int(np.argmax(values))

@@ -216,6 +216,26 @@ def test_view_opens_both_recordings_of_a_resumed_flight(tmp_path, capsys):
     assert "/world/belief: 1 rows, 1 steps" in second  # the resumed part: step 3
 
 
+def test_resuming_twice_keeps_every_part_of_the_recording(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main([*FLY, "--steps", "1", "--out", str(out)]) == 0
+    for total in (2, 4):
+        assert main(["fly", "--resume", str(out), "--steps", str(total), "--quiet"]) == 0
+    names = sorted(p.name for p in out.glob("*.rrd"))
+    assert names == ["flight-resume-2.rrd", "flight-resume.rrd", "flight.rrd"]
+    capsys.readouterr()
+    assert main(["view", str(out), "--check"]) == 0
+    listing = capsys.readouterr().out
+    parts = [ln.split(":")[0] for ln in listing.splitlines() if ln.endswith(".rrd:")]
+    assert parts == ["flight.rrd", "flight-resume.rrd", "flight-resume-2.rrd"]
+    steps = [int(b.split(" steps")[0].rsplit(" ", 1)[1])
+             for b in listing.split("/world/belief: ")[1:]]
+    assert steps == [1, 1, 2]  # step 1; step 2; steps 3 and 4
+    # --force replaces the whole flight, its resumed parts included.
+    assert main([*FLY, "--steps", "1", "--out", str(out), "--force"]) == 0
+    assert sorted(p.name for p in out.glob("*.rrd")) == ["flight.rrd"]
+
+
 def test_a_malformed_npy_is_named_without_numpys_pickle_advice(tmp_path, capsys):
     bad = tmp_path / "map.npy"
     bad.write_bytes(b"\x80\x04 not numpy at all")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from dataclasses import replace
 
@@ -81,12 +82,21 @@ def test_summary_shape(runs):
             lo, hi = entry[key]["ci95"]
             assert lo <= entry[key]["mean"] <= hi
         assert 0.0 <= entry["both_pits_share"] <= 1.0
-    paired = summary["paired"]["bopomdp_vs_myopic"]
-    assert paired["n"] == 3
-    for key in ("accumulated_reward_diff", "rmse_diff"):
-        assert {"mean", "ci95", "sign_test_p", "wilcoxon_p"} <= set(paired[key])
-    assert summary["config"]["trials"] == 3 and summary["wall_time_s"] > 0
+    others = [p for p in TINY.planners if p != "bopomdp"]
+    assert set(summary["paired"]) == {f"bopomdp_vs_{p}" for p in others}
     folder, _ = runs[1]
+    rows = list(csv.DictReader((folder / "trial_metrics.csv").open()))
+    value = {(r["planner"], int(r["trial"]), m): float(r[m]) for r in rows
+             for m in ("rmse", "wrmse", "mnll")}
+    for other in others:
+        paired = summary["paired"][f"bopomdp_vs_{other}"]
+        assert paired["n"] == 3
+        for key in ("accumulated_reward_diff", "rmse_diff", "wrmse_diff", "mnll_diff"):
+            assert {"mean", "ci95", "sign_test_p", "wilcoxon_p"} <= set(paired[key])
+        for m in ("rmse", "wrmse", "mnll"):  # the trial-by-trial differences, from the CSV
+            d = [value["bopomdp", t, m] - value[other, t, m] for t in range(3)]
+            assert paired[f"{m}_diff"]["mean"] == pytest.approx(np.mean(d), rel=1e-12)
+    assert summary["config"]["trials"] == 3 and summary["wall_time_s"] > 0
     table = (folder / "table1.md").read_text()
     assert "| BO-POMDP |" in table and "7.92" in table and "28.4" in table
     assert (folder / "accumulated_reward.png").stat().st_size > 1000

@@ -192,3 +192,67 @@ def test_unknown_names_are_refused():
     with pytest.raises(ValueError, match="iterations"):
         PlannerConfig(iterations=0)
     assert set(PLANNERS) >= {"random", "explorer", "myopic", "sbo", "bopomdp"}
+
+
+def _belief(height_scale: float, length_scale: float, kernel_cls=RBF) -> GaussianProcess:
+    """A belief over a fixed random field, its heights times height_scale and its lengths
+    times length_scale, with the kernel and noise scaled to match."""
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-2.0, 2.0, size=(30, 2))
+    y = np.sin(X[:, 0]) * np.cos(0.7 * X[:, 1])
+    kernel = kernel_cls(variance=0.3 * height_scale**2,
+                        lengthscale=(0.8 * length_scale, 1.3 * length_scale))
+    gp = GaussianProcess(kernel, noise_var=0.01 * height_scale**2,
+                         prior_mean=0.2 * height_scale)
+    gp.add(X * length_scale, y * height_scale)
+    return gp
+
+
+@pytest.mark.parametrize("sigma", ["std", "var"])
+@pytest.mark.parametrize("kind", ["bopomdp", "ucb", "explorer"])
+def test_kernel_units_make_rewards_invariant_to_the_terrains_scale(kind, sigma):
+    from planner.reward import reward_units
+
+    P = np.random.default_rng(12).uniform(-2.5, 2.5, size=(40, 2))
+    base = _belief(1.0, 1.0)
+    post = base.posterior(P)
+    want = point_rewards(post.mean, post.var, post.grad_mean, 5.0, kind, sigma,
+                         reward_units(base.kernel, "kernel", sigma))
+    for h, L in ((3.0, 1.0), (1.0, 4.0), (0.2, 0.5)):
+        gp = _belief(h, L)
+        post = gp.posterior(P * L)
+        got = point_rewards(post.mean, post.var, post.grad_mean, 5.0, kind, sigma,
+                            reward_units(gp.kernel, "kernel", sigma))
+        if kind == "ucb":  # mu / sigma_f: heights scale with the kernel, less the mean's
+            got, want_ = got - got.mean(), want - want.mean()  # ...constant, a shift only
+        else:
+            want_ = want
+        # Float summation order only: the scaled fields are the same field.
+        np.testing.assert_allclose(got, want_, rtol=1e-8, atol=1e-10)
+        if kind == "bopomdp" and (h, L) != (1.0, 1.0):  # ...while the paper's units move
+            paper = point_rewards(post.mean, post.var, post.grad_mean, 5.0, kind, sigma)
+            assert not np.allclose(paper, want, rtol=1e-3)
+
+
+def test_kernel_units_under_the_papers_unit_kernel_are_the_papers_reward():
+    from planner.reward import reward_units
+
+    gp = GaussianProcess(RBF(variance=1.0, lengthscale=1.0), noise_var=0.0025)
+    gp.add(np.array([[0.0, 0.0], [1.0, 0.5], [-0.7, 1.2]]), np.array([0.3, -0.2, 0.5]))
+    P = np.random.default_rng(13).uniform(-2, 2, size=(25, 2))
+    post = gp.posterior(P)
+    for kind in ("bopomdp", "ucb", "explorer"):
+        for sigma in ("std", "var"):
+            np.testing.assert_array_equal(
+                point_rewards(post.mean, post.var, post.grad_mean, 5.0, kind, sigma,
+                              reward_units(gp.kernel, "kernel", sigma)),
+                point_rewards(post.mean, post.var, post.grad_mean, 5.0, kind, sigma))
+    actions = ActionSet(length=1.0)
+    for units in ("paper", "kernel"):
+        planner = make_planner("bopomdp", PlannerConfig(iterations=60, units=units),
+                               np.random.default_rng(3))
+        picked = planner.plan(gp, Pose(0.0, 0.0, 0.0), actions)
+        if units == "paper":
+            first = picked
+        else:
+            assert picked.index == first.index

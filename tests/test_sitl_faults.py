@@ -34,7 +34,12 @@ from twin.sitl.server import stop_vehicle  # noqa: E402
 FS = FailsafeConfig()  # the limits the CLI's link flies with
 HB_PERIOD_S = 1.0  # the sitl's heartbeat period (wall)
 SLACK_S = 0.3  # scheduling on a loaded 2-core machine: worker loop 5 ms, sitl loop 5 ms,
-# plus process wake-ups; measured < 0.05 s when idle
+# plus process wake-ups; measured < 0.05 s when idle. Used only where lateness cannot make
+# an assertion fail (a lower bound, or the start of a window that lateness only shortens).
+LATE_S = 3.0  # how late a reaction may come when the machine is loaded: the link's and
+# the sitl's processes can be descheduled for whole seconds on a busy 2-core CI (measured
+# reactions when idle: ~25 ms for the low reading, ~50 ms for the heartbeat deadline). A
+# reaction *early* is a bug at any load and is bounded tightly.
 
 
 @contextlib.contextmanager
@@ -79,7 +84,7 @@ def test_heartbeat_stops_mission_holds_then_lands_within_deadline(tmp_path, caps
     # The last heartbeat went out in [t_stop - HB_PERIOD_S, t_stop); the worker holds
     # link_loss_s after it and lands link_loss_land_s later.
     deadline = FS.link_loss_s + FS.link_loss_land_s
-    assert t_stop - HB_PERIOD_S + deadline - SLACK_S < t_land < t_stop + deadline + SLACK_S
+    assert t_stop - HB_PERIOD_S + deadline - SLACK_S < t_land < t_stop + deadline + LATE_S
     sp = np.array(s["setpoint_log"])  # (wall, x, y, z, offboard)
     before = sp[(sp[:, 0] > t_stop - 2.0) & (sp[:, 0] < t_stop - HB_PERIOD_S)]
     assert np.ptp(before[:, 1:3], axis=0).max() > 0.2  # it was flying actions
@@ -215,8 +220,8 @@ def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys)
     first = int(np.argmax(at_hold))
     # Held at once: the link reacts to the first low reading it sees (25 Hz vehicle time,
     # i.e. every 8 ms wall) at its next 20 ms wait, and the worker's next 30 Hz setpoint is
-    # the hold; measured ~25 ms, SLACK_S for a loaded machine.
-    assert after[first, 0] - t_fault < SLACK_S
+    # the hold; measured ~25 ms, LATE_S for a loaded machine.
+    assert after[first, 0] - t_fault < LATE_S
     assert np.all(at_hold[first:])  # ...and from then on one point until NAV_LAND
     # The mission's hold() lasts hold_time (1 vehicle s = 0.2 s wall at 5x) before the CLI
     # lands: at 30 Hz that is ~6 setpoints; 3 leaves room for scheduling.

@@ -27,7 +27,7 @@ from flight.experiments.executors import RunOptions
 from flight.experiments.outputs import display_name, format_interval
 from flight.experiments.plan import RunPlan, read_plan
 from flight.experiments.run import run_plan
-from flight.mission.config import MissionConfig
+from flight.mission.config import LEARNING_FLAGS, MissionConfig
 from flight.output.run_folder import open_folder
 
 # Flags that are a sweep file's grid axes: not allowed beside --sweep.
@@ -55,9 +55,7 @@ def experiment_from_args(args: argparse.Namespace,
                                       terrain_size=args.terrain_size, steps=args.steps,
                                       kappa=args.kappa, sigma=args.sigma, depth=args.depth,
                                       iterations=args.iterations, seed=args.seed,
-                                      hyper=args.hyper, mean_model=args.mean_model,
-                                      refit_every=args.refit_every,
-                                      terrain_scale=args.terrain_scale)
+                                      **{key: getattr(args, key) for key in LEARNING_FLAGS})
     if args.planners is not None:
         planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
     else:
@@ -95,7 +93,7 @@ def sweep_from_args(args: argparse.Namespace, base: SweepSpec | None = None) -> 
         mission.update(load_toml(args.config))
     if _given(args, "iterations"):
         mission["iterations"] = args.iterations
-    for key in ("terrain_size", "hyper", "mean_model", "refit_every", "terrain_scale"):
+    for key in ("terrain_size", *LEARNING_FLAGS):
         if _given(args, key):
             mission[key] = getattr(args, key)
     if mission:

@@ -44,7 +44,7 @@ from flight.output.recorder import (
     VizConfig,
     viewer_executable,
 )
-from flight.output.rrd import RECORDING, RESUMED_RECORDING
+from flight.output.rrd import RECORDING, RESUMED_RECORDING, next_recording
 from flight.output.run_folder import RunFolder, open_new_folder
 from twin.faults import FaultSpec, parse_fault
 from twin.models.terrain_gen import Terrain
@@ -52,7 +52,7 @@ from twin.models.terrain_gen import Terrain
 EXIT_FAILSAFE = 3  # a failsafe stopped the flight (link lost, too low, geofence)
 SUMMARY, RECONSTRUCTION, BELIEF = "summary.json", "reconstruction.ply", "belief.png"
 FLY_FILES = (OBSERVATIONS_FILE, STEPS_FILE, RUN_INFO, SUMMARY, RECONSTRUCTION, BELIEF,
-             RECORDING, RESUMED_RECORDING)
+             RECORDING, RESUMED_RECORDING, "flight-resume-*.rrd")
 LINK_KINDS = ("kinematic", "twin")  # besides MAVLink addresses
 FAILSAFE_STATUSES = ("link_lost", "low_altitude", "geofence_breach")
 DEFAULT_LINK_TIMEOUT_S = 10.0
@@ -114,8 +114,8 @@ def make_link(options: LinkOptions, terrain: Terrain, config: MissionConfig,
 
 
 def viz_config(words: list[str], out: Path, resumed: bool) -> VizConfig:
-    """VizConfig from `--rerun MODE [URL]`; a resumed flight records into flight-resume.rrd,
-    beside the interrupted one's flight.rrd."""
+    """VizConfig from `--rerun MODE [URL]`; a resumed flight records into flight-resume.rrd
+    (flight-resume-2.rrd for a second resume, ...), beside the interrupted one's flight.rrd."""
     mode, rest = words[0], words[1:]
     if mode == "connect":
         if len(rest) != 1:
@@ -126,7 +126,7 @@ def viz_config(words: list[str], out: Path, resumed: bool) -> VizConfig:
         raise ConfigError(f"--rerun {mode} takes no further argument, got {' '.join(rest)}")
     if mode == "spawn":
         return VizConfig("spawn", viewer=viewer_executable())
-    path = out / (RESUMED_RECORDING if resumed else RECORDING) if mode == "file" else None
+    path = next_recording(out, resumed) if mode == "file" else None
     return VizConfig(mode, path=path)
 
 
@@ -223,8 +223,10 @@ def run(args, flags: dict[str, Any], signing_key: bytes | None = None) -> int:
     """Fly; returns the exit status (0, or EXIT_FAILSAFE when a link failsafe stopped it)."""
     # The recorder's process starts first, so that its imports (rerun, matplotlib, the GP)
     # run beside this process's own (MuJoCo, the planner) and the twin's build.
+    # A spawn without a viewer is refused before any process starts (plan_flight says why).
     mode = args.rerun[0]
-    process = RecorderProcess() if mode in MODES and mode != "off" else None
+    wanted = mode in MODES and mode != "off" and (mode != "spawn" or viewer_executable())
+    process = RecorderProcess() if wanted else None
     try:
         plan = plan_flight(args, flags, signing_key)
         if plan.resume is not None:

@@ -222,6 +222,38 @@ def sweep_markdown(rows: Iterable[dict[str, Any]], spec: SweepSpec) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _difference(entry: dict[str, Any]) -> str:
+    """A paired difference "mean ± half-width", marked where its 95 % interval excludes 0
+    (lower is better for the map errors it is used for)."""
+    text_ = format_interval(entry)
+    lo, hi = entry["ci95"]
+    if lo is not None and lo > 0:
+        return f"{text_} (worse)"
+    if hi is not None and hi < 0:
+        return f"{text_} (better)"
+    return text_
+
+
+def versus_markdown(cells: dict[str, dict[str, Any]]) -> str:
+    """BO-POMDP minus each other planner, per cell: RMSE, WRMSE and MNLL paired over the
+    same start poses (summary.json's `paired`), mean ± 95 % half-width; "" when no cell
+    ran BO-POMDP beside another planner."""
+    if not any(doc.get("paired") for doc in cells.values()):
+        return ""
+    lines = ["## BO-POMDP minus each baseline, paired over the same start poses", "",
+             "Negative is better for BO-POMDP; (better) or (worse) where the 95 % interval "
+             "excludes 0.", "",
+             "| cell | baseline | trials | RMSE | WRMSE | MNLL |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for name, doc in cells.items():
+        for key, entry in doc.get("paired", {}).items():
+            other = key.removeprefix("bopomdp_vs_")
+            diffs = [_difference(entry[f"{m}_diff"]) for m in ("rmse", "wrmse", "mnll")]
+            lines.append(f"| {name} | {display_name(other)} | {entry['n']} | "
+                         + " | ".join(diffs) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def sweep_csv(rows: Sequence[dict[str, Any]]) -> str:
     """sweep.csv: the rows' keys as columns (floats with repr, None as empty)."""
     buf = io.StringIO(newline="")
@@ -239,4 +271,6 @@ def write_sweep(out: Path, rows: list[dict[str, Any]], doc: dict[str, Any],
     """sweep.json (`doc`), sweep.csv and sweep.md at the top of a sweep's folder."""
     write_json(out / "sweep.json", doc)
     write_atomic(out / "sweep.csv", sweep_csv(rows))
-    write_atomic(out / "sweep.md", sweep_markdown(rows, spec))
+    versus = versus_markdown(doc["claims"])
+    write_atomic(out / "sweep.md", sweep_markdown(rows, spec) + ("\n" + versus if versus
+                                                                 else ""))

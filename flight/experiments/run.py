@@ -188,7 +188,8 @@ def run_plan(plan: RunPlan, out: str | Path | None, options: RunOptions | None =
         return out, summaries[""]
     rows = sweep_rows(plan.cells, summaries)
     claims = {name: {"claims": summary["claims"],
-                     "rmse_ratio_random_bopomdp": summary["rmse_ratio_random_bopomdp"]}
+                     "rmse_ratio_random_bopomdp": summary["rmse_ratio_random_bopomdp"],
+                     "paired": summary.get("paired", {})}
               for name, summary in summaries.items()}
     doc = jsonable({"rows": rows, "claims": claims, "failures": all_failures,
                     "sweep": plan.sweep.to_dict(), "wall_time_s": wall, "workers": workers,

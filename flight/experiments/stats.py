@@ -1,6 +1,6 @@
 """The statistics of an experiment: per planner means with Student-t 95 % intervals, the
-paired BO-POMDP vs myopic comparison over the same start poses, and the summary.json
-document they make (its keys are in docs/formats.md)."""
+paired comparisons of BO-POMDP with each other planner over the same start poses, and the
+summary.json document they make (its keys are in docs/formats.md)."""
 
 from __future__ import annotations
 
@@ -30,15 +30,17 @@ def mean_ci95(values: Sequence[float]) -> dict[str, Any]:
 
 
 def paired_comparison(a: Sequence[TrialResult], b: Sequence[TrialResult]) -> dict[str, Any]:
-    """a minus b over the same trials (same start poses): final accumulated reward and RMSE
-    differences with 95 % intervals, a two-sided sign test and Wilcoxon signed-rank test."""
+    """a minus b over the same trials (same start poses): final accumulated reward, RMSE,
+    WRMSE and MNLL differences with 95 % intervals, a two-sided sign test and Wilcoxon
+    signed-rank test."""
     from scipy import stats
 
     by_trial = {r.trial: r for r in b}
     pairs = [(r, by_trial[r.trial]) for r in a if r.trial in by_trial]
     out: dict[str, Any] = {"n": len(pairs)}
-    for key, get in (("accumulated_reward", lambda r: float(r.accumulated[-1])),
-                     ("rmse", lambda r: r.metrics["rmse"])):
+    getters = {"accumulated_reward": lambda r: float(r.accumulated[-1]),
+               **{m: (lambda r, m=m: r.metrics[m]) for m in METRICS}}
+    for key, get in getters.items():
         d = np.array([get(x) - get(y) for x, y in pairs])
         entry = mean_ci95(d) if len(d) else {"mean": None, "ci95": [None, None]}
         positive, negative = int(np.sum(d > 0)), int(np.sum(d < 0))
@@ -80,10 +82,11 @@ def summarise(config: ExperimentConfig, results: Sequence[TrialResult],
         planners[name] = entry
     doc: dict[str, Any] = {"planners": planners, "claims": evaluate_claims(results),
                            "rmse_ratio_random_bopomdp": rmse_ratio(results)}
-    if "bopomdp" in config.planners and "myopic" in config.planners:
-        doc["paired"] = {"bopomdp_vs_myopic": paired_comparison(
-            [r for r in results if r.planner == "bopomdp"],
-            [r for r in results if r.planner == "myopic"])}
+    if "bopomdp" in config.planners:
+        ours = [r for r in results if r.planner == "bopomdp"]
+        doc["paired"] = {f"bopomdp_vs_{other}": paired_comparison(
+            ours, [r for r in results if r.planner == other])
+            for other in config.planners if other != "bopomdp"}
     terrain = build_terrain(config.mission)
     if terrain.name == "two_pits":
         doc["pits"] = {"centres": pit_centres(terrain).tolist(),

@@ -78,7 +78,8 @@ def mission_terrain(config: MissionConfig) -> Terrain:
 def planner_config(config: MissionConfig) -> PlannerConfig:
     """The planner's share of the mission config."""
     return PlannerConfig(kappa=float(config.kappa), depth=int(config.depth),
-                         iterations=int(config.iterations), sigma=config.sigma)
+                         iterations=int(config.iterations), sigma=config.sigma,
+                         units=config.reward_units)
 
 
 def build_planner(config: MissionConfig, rng: np.random.Generator):

@@ -27,7 +27,7 @@ from flight.config import (
 from planner.hyper import MEAN_MODELS
 from planner.kernels import KERNELS
 from planner.planners import PLANNERS
-from planner.reward import SIGMA_READINGS
+from planner.reward import REWARD_UNITS, SIGMA_READINGS
 from twin.models.terrain_gen import TerrainError, parse_size
 
 
@@ -47,6 +47,10 @@ BOUNDS = vector(2, number(0, strict=True), "two positive numbers (low, high)")
 HYPER_MODES = ("fixed", "learned")
 
 
+# The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
+LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units")
+
+
 @dataclass(frozen=True)
 class MissionConfig:
     """Everything that defines one mapping flight; validated when built.
@@ -64,6 +68,9 @@ class MissionConfig:
     depth: MCTS look-ahead in actions (> 0; the paper: 3).
     iterations: MCTS iterations per decision (> 0).
     sigma: "std" (the paper's Eq. traj_val_belief uses sigma) or "var".
+    reward_units: "paper" (metres and slopes as they are) or "kernel" (slopes and sigma in
+        the belief kernel's own units: the paper's sum under its fixed unit kernel, and a
+        kappa whose balance does not move with the learned kernel's scale); planner/reward.py.
     kernel: GP kernel name in planner.kernels.KERNELS.
     kernel_variance: kernel signal variance, m^2 (> 0).
     lengthscale: kernel length-scale, metres (> 0).
@@ -99,6 +106,7 @@ class MissionConfig:
     depth: int = setting(3, integer(1))
     iterations: int = setting(300, integer(1))
     sigma: str = setting("std", one_of(SIGMA_READINGS))
+    reward_units: str = setting("paper", one_of(REWARD_UNITS))
     kernel: str = setting("rbf", one_of(lambda: KERNELS, "kernel"))
     kernel_variance: float = setting(1.0, number(0, strict=True))
     lengthscale: float = setting(1.0, number(0, strict=True))

@@ -41,7 +41,7 @@ from planner.gp import GaussianProcess
 from planner.hyper import HyperLearner, LearningStep
 from planner.metrics import mnll, rmse, wrmse
 from planner.planners import Decision
-from planner.reward import trajectory_reward
+from planner.reward import reward_units, trajectory_reward
 from twin.models.terrain_gen import Terrain
 
 OBSERVATIONS_FILE, STEPS_FILE = "observations.csv", "steps.csv"
@@ -61,9 +61,10 @@ def draw_start_pose(terrain: Terrain, margin: float, rng: np.random.Generator,
 
 def action_reward(belief: GaussianProcess, action: Action, config: MissionConfig) -> float:
     """Eq. traj_val_belief of `action` under `belief`: sum over its sample points of
-    ||grad mu|| + kappa sigma, dimensionless-plus-metres as in the paper."""
+    ||grad mu|| + kappa sigma, in the mission's reward units (planner/reward.py)."""
+    units = reward_units(belief.kernel, config.reward_units, config.sigma)
     return float(trajectory_reward(belief.posterior(action.points), config.kappa,
-                                   sigma=config.sigma, kind="bopomdp"))
+                                   sigma=config.sigma, kind="bopomdp", units=units))
 
 
 

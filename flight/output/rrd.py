@@ -8,12 +8,33 @@ from pathlib import Path
 RECORDING, RESUMED_RECORDING = "flight.rrd", "flight-resume.rrd"
 
 
+def _resume_number(path: Path) -> int:
+    """1 for flight-resume.rrd, N for flight-resume-N.rrd, 0 for anything else."""
+    stem = path.name.removesuffix(".rrd")
+    if stem == RESUMED_RECORDING.removesuffix(".rrd"):
+        return 1
+    head, _, n = stem.rpartition("-")
+    return int(n) if head == "flight-resume" and n.isdigit() and int(n) >= 2 else 0
+
+
 def recordings_of(run: Path) -> list[Path]:
-    """A run folder's recordings, in flight order: flight.rrd, and flight-resume.rrd when
-    the flight was resumed (the part flown after the resume). `run` may be an .rrd file."""
+    """A run folder's recordings, in flight order: flight.rrd, then one per resume
+    (flight-resume.rrd, flight-resume-2.rrd, ...: the part flown after each `--resume`).
+    `run` may be an .rrd file."""
     if run.is_file():
         return [run]
-    return [p for p in (run / RECORDING, run / RESUMED_RECORDING) if p.is_file()]
+    resumed = sorted((p for p in run.glob("flight-resume*.rrd") if _resume_number(p)),
+                     key=_resume_number)
+    return [p for p in (run / RECORDING,) if p.is_file()] + resumed
+
+
+def next_recording(run: Path, resumed: bool) -> Path:
+    """Where a flight records: flight.rrd, or for a resume the first of flight-resume.rrd,
+    flight-resume-2.rrd, ... not yet written, so resuming twice keeps both parts."""
+    if not resumed:
+        return run / RECORDING
+    n = max((_resume_number(p) for p in recordings_of(run)), default=0)
+    return run / (RESUMED_RECORDING if n == 0 else f"flight-resume-{n + 1}.rrd")
 
 
 def recording_complete(path: Path) -> bool:

@@ -26,7 +26,7 @@ class RunFolder:
         return self.path / name
 
     def note(self, *names: str) -> None:
-        """Files this command writes into the folder (for `discard`)."""
+        """Files this command writes into the folder, names or glob patterns (for `discard`)."""
         self.written.update(names)
 
     def discard(self) -> None:
@@ -35,7 +35,8 @@ class RunFolder:
             shutil.rmtree(self.path, ignore_errors=True)
             return
         for name in self.written:
-            (self.path / name).unlink(missing_ok=True)
+            for target in self.path.glob(name):
+                target.unlink(missing_ok=True)
 
 
 def check_writable(path: Path) -> None:
@@ -94,10 +95,10 @@ def open_new_folder(path: str | Path | None, prefix: str, own_files: Iterable[st
         if not force:
             raise ConfigError(f"{path} is not empty: choose another --out{resume_hint}, or "
                               f"replace the run in it with --force")
-        for name in own_files:
-            target = Path(path) / name
-            if target.is_dir():
-                shutil.rmtree(target)
-            else:
-                target.unlink(missing_ok=True)
+        for name in own_files:  # a name or a glob pattern (flight-resume-*.rrd)
+            for target in Path(path).glob(name):
+                if target.is_dir():
+                    shutil.rmtree(target)
+                else:
+                    target.unlink(missing_ok=True)
     return open_folder(path, prefix)
