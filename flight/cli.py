@@ -80,8 +80,12 @@ def _link_kind(text: str) -> str:
     return text
 
 
-def _mission_flags(p: argparse.ArgumentParser, steps: int, kappa: float, terrain: str) -> None:
-    """The mission flags fly and experiment share; defaults as each command takes them."""
+def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
+    """The mission flags fly and experiment share; `defaults` where a command's differ from
+    MissionConfig's (EXPERIMENT_DEFAULTS)."""
+    d = {"steps": M.steps, "kappa": M.kappa, "terrain": M.terrain, "hyper": M.hyper,
+         "terrain_scale": M.terrain_scale, **defaults}
+    steps, kappa, terrain = d["steps"], d["kappa"], d["terrain"]
     p.add_argument("--terrain", default=None, metavar="NAME|FILE",
                    help=f"a generator ({TERRAINS}), a .npy/.png height map (with "
                         f"--terrain-size) or an .stl/.obj/.ply mesh (default {terrain})")
@@ -97,10 +101,10 @@ def _mission_flags(p: argparse.ArgumentParser, steps: int, kappa: float, terrain
     p.add_argument("--seed", type=int, default=None,
                    help=f"seed of every random stream (default {M.seed})")
     p.add_argument("--terrain-scale", type=float, default=None, metavar="K",
-                   help="multiply every terrain height by K (default 1)")
+                   help=f"multiply every terrain height by K (default {d['terrain_scale']:g})")
     p.add_argument("--hyper", choices=HYPER_MODES, default=None,
                    help=f"the belief's kernel, noise and mean: fixed (the paper) or learned "
-                        f"online by MAP (default {M.hyper})")
+                        f"online by MAP (default {d['hyper']})")
     p.add_argument("--mean-model", choices=MEAN_MODELS, default=None,
                    help=f"a learned belief's prior mean (default {M.mean_model}: a constant "
                         f"with a prior at --config's prior_mean; planner/hyper.py)")
@@ -122,7 +126,7 @@ def _fly_parser(sub) -> None:
                     "measure the ground, update the GP belief) and write a run folder: "
                     "observations.csv, steps.csv, run.json, summary.json, "
                     "reconstruction.ply, belief.png, flight.rrd (docs/formats.md).")
-    _mission_flags(fly, M.steps, M.kappa, M.terrain)
+    _mission_flags(fly, {})
     fly.add_argument("--planner", default=None,
                      help=f"{', '.join(PLANNERS)} (default {M.planner}; exhaustive: every "
                           f"action sequence, the oracle MCTS is tested against)")
@@ -168,7 +172,7 @@ def _experiment_parser(sub) -> None:
                     "table1.md and accumulated_reward.png (docs/formats.md). Crash-safe: "
                     "--resume continues an interrupted run to the same files.")
     e = EXPERIMENT_DEFAULTS
-    _mission_flags(exp, e["steps"], e["kappa"], e["terrain"])
+    _mission_flags(exp, e)
     exp.add_argument("--planners", default=None, metavar="A,B,...",
                      help=f"comma-separated, from {', '.join(PLANNERS)} (default "
                           f"{','.join(DEFAULT_PLANNERS)})")

@@ -208,7 +208,9 @@ def test_sweep_writes_a_folder_per_cell_and_the_combined_table(tmp_path, capsys)
     assert md.count("\n| ") == 2 + 8  # header, separator, one row per cell and planner
     # A cell is exactly the single experiment with the same settings.
     single = tmp_path / "single"
+    # (A sweep's omitted axes take MissionConfig's defaults, not the single experiment's.)
     assert main(["experiment", "--terrain", "hills", "--kappa", "5", "--depth", "2",
+                 "--terrain-scale", "1", "--hyper", "learned",
                  "--planners", "random,myopic", "--trials", "2", "--steps", "3",
                  "--iterations", "10", "--seed", "4", "--quiet", "--out", str(single)]) == 0
     _same_files(out / "hills_kappa5_depth2_std", single)

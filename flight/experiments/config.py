@@ -52,10 +52,16 @@ from flight.mission.config import HYPER_MODES, TERRAIN_SIZE, MissionConfig, pars
 from planner.planners import PLANNERS
 from planner.reward import SIGMA_READINGS
 
-DEFAULT_PLANNERS = ("random", "sbo", "myopic", "bopomdp")
-# The experiment's defaults where they differ from MissionConfig's (the paper's second
-# experiment; Figure compTraj's first experiment for --figure behaviour).
-EXPERIMENT_DEFAULTS = {"terrain": "two_pits", "steps": 50, "kappa": 5.0}
+# The paper's four planners and the myopic explorer of Figure compTraj, so the default
+# experiment tests all four claims (flight/experiments/claims.py).
+DEFAULT_PLANNERS = ("random", "sbo", "myopic", "bopomdp", "explorer")
+# The experiment's defaults where they differ from MissionConfig's: the paper's second
+# experiment (two_pits, 50 steps, kappa 5, its fixed unit kernel) with the pits twice as
+# deep, the regime of the README's sweep where the most of the paper's claims hold (a and
+# d; at the paper's depth only a). Figure compTraj's first experiment for --figure
+# behaviour.
+EXPERIMENT_DEFAULTS = {"terrain": "two_pits", "steps": 50, "kappa": 5.0, "terrain_scale": 2.0,
+                       "hyper": "fixed"}
 BEHAVIOUR_DEFAULTS = {"terrain": "diagonal", "steps": 35, "kappa": 5.0}
 DEFAULT_TRIALS = 50
 EXPERIMENT_LINKS = ("kinematic", "twin")
