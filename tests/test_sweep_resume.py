@@ -18,6 +18,7 @@ from flight.experiments.config import SweepSpec
 from flight.experiments.executors import FAIL_ENV
 from flight.experiments.results import RESULTS_FILE, ResultsLog
 
+ROOT = Path(__file__).resolve().parents[1]
 RUN_DEPENDENT = ("wall_time_s", "workers", "executor")
 FILES = ("trials.csv", "table1.md", "accumulated_reward.png")
 
@@ -244,3 +245,14 @@ def test_bad_sweep_file_is_one_line_and_status_2(tmp_path, capsys, text, flags, 
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 1 and lines[0].startswith("bopomdp: error: "), lines
     assert message in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "examples" / "sweeps").glob("*.toml")),
+                         ids=lambda p: p.name)
+def test_the_readmes_sweep_files_are_valid_sweeps(path, monkeypatch):
+    monkeypatch.chdir(ROOT)  # their terrain files are named from the checkout's root
+    cells = SweepSpec.from_toml(path).cells()
+    assert cells
+    for cell in cells:
+        terrain = cell.config.mission.terrain
+        assert ":" in terrain or "." not in terrain or (ROOT / terrain).is_file(), terrain
