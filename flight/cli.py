@@ -348,6 +348,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = " ".join(str(exc).split()) or type(exc).__name__
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
+    except MemoryError:
+        if debug:
+            raise
+        print(f"{PROG}: error: out of memory (a terrain, an area or a flight too large for "
+              f"this machine)", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130

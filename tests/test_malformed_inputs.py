@@ -202,3 +202,31 @@ def test_malformed_fault_flags(tmp_path, capsys, text):
         return
     # A well-formed fault on the kinematic link is refused too (faults need the twin).
     _refused(capsys, [*FLY, "--fault", text, "--out", str(tmp_path / "o")])
+
+
+# --- absurd sizes and places ----------------------------------------------------------------------
+def test_a_complex_height_map_is_refused(tmp_path, capsys):
+    path = tmp_path / "map.npy"
+    np.save(path, np.ones((20, 20)) * (1 + 2j))
+    _refused(capsys, [*FLY, "--terrain", str(path), "--terrain-size", "4x4"])
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("size", ["100000x100000", "600x600"])
+def test_an_area_too_large_for_memory_is_one_line_not_a_memory_error(tmp_path, capsys, size):
+    # 600 m at 0.1 m is 36 million nodes (MAX_TERRAIN_NODES is 25 million); 100 km asks
+    # for terabytes. Both must be refused before anything is allocated.
+    capsys.readouterr()
+    assert main([*FLY, "--terrain", "hills", "--terrain-size", size, "--out",
+                 str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "smaller area" in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("start", ["[1000.0, 0.0, 0.0]", "[0.0, -5.5, 1.0]"])
+def test_a_start_off_the_map_is_refused(tmp_path, capsys, start):
+    (tmp_path / "m.toml").write_text(f"start = {start}\n")  # two_pits spans -5..5 m
+    _refused(capsys, [*FLY, "--terrain", "two_pits", "--config", str(tmp_path / "m.toml"),
+                      "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()

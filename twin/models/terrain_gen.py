@@ -154,9 +154,23 @@ def grid_mesh(xs: np.ndarray, ys: np.ndarray, z: np.ndarray) -> tuple[np.ndarray
 
 
 # --- built-in generators ------------------------------------------------------------------
+# The most grid nodes a terrain may have: 25 million float64 heights are 200 MB, and the
+# twin's MuJoCo height field and the metrics' grids hold copies; 500 x 500 m at 0.1 m.
+MAX_TERRAIN_NODES = 25_000_000
+
+
+def check_grid_size(nx: int, ny: int, what: str) -> None:
+    """TerrainError unless an nx x ny grid fits MAX_TERRAIN_NODES (a clear line, not a
+    MemoryError a whole planet's height map would raise)."""
+    if nx * ny > MAX_TERRAIN_NODES:
+        raise TerrainError(f"{what} needs a {nx} x {ny} grid, more than "
+                           f"{MAX_TERRAIN_NODES:,} nodes: use a smaller area")
+
+
 def _grid(size: tuple[float, float], resolution: float):
     nx = int(round(size[0] / resolution)) + 1
     ny = int(round(size[1] / resolution)) + 1
+    check_grid_size(nx, ny, f"a {size[0]:g} x {size[1]:g} m terrain at {resolution:g} m")
     xs = np.linspace(-size[0] / 2, size[0] / 2, nx)
     ys = np.linspace(-size[1] / 2, size[1] / 2, ny)
     gx, gy = np.meshgrid(xs, ys)
@@ -314,6 +328,8 @@ def from_height_map(path: Path, size: tuple[float, float]) -> Terrain:
         raise TerrainError(f"cannot read height map {path}: {exc}") from None
     if not np.issubdtype(np.asarray(h).dtype, np.number):
         raise TerrainError(f"height map {path} does not hold numbers")
+    if np.iscomplexobj(h):
+        raise TerrainError(f"height map {path} holds complex numbers, not heights")
     return Terrain(np.asarray(h, dtype=float), (-size[0] / 2, size[0] / 2),
                    (-size[1] / 2, size[1] / 2), path.stem)
 
@@ -334,6 +350,7 @@ def from_mesh(path: Path, resolution: float = 0.05) -> Terrain:
         raise TerrainError(f"mesh {path} has no extent in x and y")
     nx = max(2, int(round((x1 - x0) / resolution)) + 1)
     ny = max(2, int(round((y1 - y0) / resolution)) + 1)
+    check_grid_size(nx, ny, f"mesh {path} ({x1 - x0:g} x {y1 - y0:g} m at {resolution:g} m)")
     xs, ys = np.linspace(x0, x1, nx), np.linspace(y0, y1, ny)
     gx, gy = np.meshgrid(xs, ys)
     origins = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z1 + 1.0)])
