@@ -52,6 +52,7 @@ BAD_VALUES = {
     "kernel": st.text(max_size=8).filter(lambda s: s not in
                                          ("rbf", "matern32", "matern52", "exponential")),
     "grid": st.integers(max_value=1),
+    "speed": st.floats(max_value=0.0499),  # 1e-6 m/s once grew to 7.8 GB and died
     "unknown_key": st.integers(),
 }
 

@@ -47,6 +47,7 @@ BOUNDS = vector(2, number(0, strict=True), "two positive numbers (low, high)")
 HYPER_MODES = ("fixed", "learned")
 
 
+MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
 LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units")
 
@@ -88,7 +89,8 @@ class MissionConfig:
     variance_bounds, lengthscale_bounds, noise_var_bounds: the learned parameters' bounds
         (m^2, m, m^2), each (low, high) around its prior median.
     terrain_scale: every terrain height multiplied by this (> 0): the relief's amplitude.
-    speed: ground speed along the splines, m/s (> 0).
+    speed: ground speed along the splines, m/s (>= MIN_SPEED: slower, a 1 m action's
+        reference at 500 Hz would outgrow memory).
     grid: the evaluation grid is grid x grid points over the terrain (>= 2).
     seed: the seed of every random stream of the flight (>= 0).
     start: start pose (x m, y m, heading rad), or None to draw it from the seeded stream.
@@ -120,7 +122,7 @@ class MissionConfig:
     lengthscale_bounds: tuple[float, float] = setting((0.2, 10.0), BOUNDS)
     noise_var_bounds: tuple[float, float] = setting((1e-6, 1.0), BOUNDS)
     terrain_scale: float = setting(1.0, number(0, strict=True))
-    speed: float = setting(1.0, number(0, strict=True))
+    speed: float = setting(1.0, number(MIN_SPEED, what=f"a speed of at least {MIN_SPEED} m/s"))
     grid: int = setting(50, integer(2))
     seed: int = setting(0, integer(0))
     start: tuple[float, float, float] | None = setting(None, START)
