@@ -231,3 +231,12 @@ def test_a_start_off_the_map_is_refused(tmp_path, capsys, start):
     _refused(capsys, [*FLY, "--terrain", "two_pits", "--config", str(tmp_path / "m.toml"),
                       "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+def test_an_altitude_beyond_the_rangefinders_range_is_refused(tmp_path, capsys):
+    # The twin's laser reads up to 10 m (twin/rangefinder.py); at 60 m every reading of a
+    # flight once came back invalid, and the flight "completed" without a word.
+    (tmp_path / "m.toml").write_text("altitude = 60.0\n")
+    _refused(capsys, ["fly", "--link", "twin", "--steps", "1", "--quiet", "--rerun", "off",
+                      "--config", str(tmp_path / "m.toml"), "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()

@@ -60,6 +60,11 @@ class TwinLink:
         if not (np.isfinite(altitude) and altitude >= top + self.config.min_clearance):
             raise LinkError(f"altitude {altitude} m does not clear the terrain's highest point "
                             f"{top:.2f} m by {self.config.min_clearance} m")
+        reach = self.config.rangefinder.max_range
+        if altitude - top > reach:  # then no reading anywhere on the map would be valid
+            raise LinkError(f"altitude {altitude} m is {altitude - top:.2f} m above the "
+                            f"terrain's highest point, beyond the rangefinder's {reach:g} m "
+                            f"range: no reading would be valid")
 
     # --- DroneLink ---------------------------------------------------------------------------
     def start(self, pose: Pose, altitude: float | None = None) -> None:
