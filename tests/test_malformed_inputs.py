@@ -240,3 +240,13 @@ def test_an_altitude_beyond_the_rangefinders_range_is_refused(tmp_path, capsys):
     _refused(capsys, ["fly", "--link", "twin", "--steps", "1", "--quiet", "--rerun", "off",
                       "--config", str(tmp_path / "m.toml"), "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+def test_a_mesh_with_a_nan_vertex_is_refused(tmp_path, capsys):
+    import trimesh
+
+    vertices = np.array([[0, 0, 0], [4, 0, 0], [0, 4, 0], [4, 4, np.nan]], float)
+    path = tmp_path / "nan.stl"
+    trimesh.Trimesh(vertices, [[0, 1, 2], [1, 3, 2]], process=False).export(path)
+    _refused(capsys, [*FLY, "--terrain", str(path), "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()

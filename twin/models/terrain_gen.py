@@ -340,11 +340,18 @@ def from_mesh(path: Path, resolution: float = 0.05) -> Terrain:
     import trimesh
 
     try:
-        mesh = trimesh.load(path, force="mesh")
+        # Read as written (processing would drop a NaN vertex and its faces unseen), checked,
+        # then cleaned: duplicate vertices merged, zero-area triangles removed.
+        mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds on a malformed file
         raise TerrainError(f"cannot read mesh {path}: {exc}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise TerrainError(f"mesh {path} has no triangles")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise TerrainError(f"mesh {path} has vertices that are not finite numbers")
+    mesh.process(validate=True)
+    if len(mesh.faces) == 0:
+        raise TerrainError(f"mesh {path} has no triangles of non-zero area")
     (x0, y0, z0), (x1, y1, z1) = mesh.bounds
     if not (x1 > x0 and y1 > y0):
         raise TerrainError(f"mesh {path} has no extent in x and y")
