@@ -250,3 +250,7 @@ def test_a_mesh_with_a_nan_vertex_is_refused(tmp_path, capsys):
     trimesh.Trimesh(vertices, [[0, 1, 2], [1, 3, 2]], process=False).export(path)
     _refused(capsys, [*FLY, "--terrain", str(path), "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+def test_a_sitl_start_off_the_map_is_refused(capsys):
+    _refused(capsys, ["sitl", "--terrain", "hills", "--start", "500,500", "--duration", "1"])
