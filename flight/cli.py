@@ -30,6 +30,7 @@ from flight.links.protocol import LinkError
 from flight.mission.config import HYPER_MODES, LEARNING_FLAGS
 from flight.mission.config import MissionConfig as M
 from flight.output.recorder import MODES
+from flight.output.run_folder import release_all
 from planner.hyper import MEAN_MODELS
 from planner.kernels import KERNELS
 from planner.planners import PLANNERS
@@ -357,6 +358,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        release_all()  # the run folders' writer locks end with the command
 
 
 if __name__ == "__main__":

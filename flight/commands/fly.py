@@ -230,7 +230,7 @@ def run(args, flags: dict[str, Any], signing_key: bytes | None = None) -> int:
     try:
         plan = plan_flight(args, flags, signing_key)
         if plan.resume is not None:
-            folder = RunFolder(Path(args.resume), created=False)
+            folder = RunFolder(Path(args.resume), created=False)  # locked: one writer
         else:
             folder = open_new_folder(args.out, "fly", FLY_FILES, force=args.force,
                                      resume_hint=", resume it with --resume")

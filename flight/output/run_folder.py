@@ -1,8 +1,17 @@
 """Run folders: where each command writes, made so that two runs never share one by
-accident and a command that fails before it measured anything leaves nothing behind."""
+accident and a command that fails before it measured anything leaves nothing behind.
+
+One writer per folder: every command that writes a run folder holds an exclusive
+`fcntl.flock` on its `.lock` file (which holds the writer's pid) from opening the folder to
+the command's end (`release_all`, called by the CLI), and the kernel drops it when the
+process dies, so a killed command never leaves the folder locked. A second process gets a
+one-line ConfigError naming the holder's pid. Within one process the lock is re-entrant
+(a Python caller running two commands in turn is one writer)."""
 
 from __future__ import annotations
 
+import fcntl
+import os
 import shutil
 import time
 from collections.abc import Iterable
@@ -11,6 +20,46 @@ from pathlib import Path
 from flight.config import ConfigError
 
 RUNS = Path("runs")
+LOCK_FILE = ".lock"
+_HELD: dict[Path, int] = {}  # folder (resolved) -> the open lock file this process holds
+
+
+def lock_folder(path: Path) -> bool:
+    """Take the folder's writer lock (re-entrant in this process); True if this call made
+    the lock file. ConfigError naming the holder's pid if another process holds it."""
+    key = path.resolve()
+    if key in _HELD:
+        return False
+    lock_path = path / LOCK_FILE
+    made = not lock_path.exists()
+    try:
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise OSError(f"cannot write to output folder {path}: {exc.strerror or exc}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise ConfigError(f"{path} is in use by another bopomdp command (pid {holder}): "
+                          f"wait for it to end, or choose another --out") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _HELD[key] = fd
+    return made
+
+
+def release_folder(path: Path) -> None:
+    """Drop this process's lock on `path`, if it holds one."""
+    fd = _HELD.pop(path.resolve(), None)
+    if fd is not None:
+        os.close(fd)
+
+
+def release_all() -> None:
+    """Drop every folder lock this process holds (the end of a command)."""
+    while _HELD:
+        os.close(_HELD.popitem()[1])
 
 
 class RunFolder:
@@ -18,9 +67,10 @@ class RunFolder:
     written: names of the files this command put there, removed by `discard` if the folder
     was not made here."""
 
-    def __init__(self, path: Path, created: bool) -> None:
+    def __init__(self, path: Path, created: bool, lock: bool = True) -> None:
         self.path, self.created = path, created
         self.written: set[str] = set()
+        self.made_lock = lock_folder(path) if lock else False
 
     def __truediv__(self, name: str) -> Path:
         return self.path / name
@@ -31,12 +81,15 @@ class RunFolder:
 
     def discard(self) -> None:
         """Undo the folder: remove it if this command made it, else the files it noted."""
+        release_folder(self.path)
         if self.created:
             shutil.rmtree(self.path, ignore_errors=True)
             return
         for name in self.written:
             for target in self.path.glob(name):
                 target.unlink(missing_ok=True)
+        if self.made_lock:
+            (self.path / LOCK_FILE).unlink(missing_ok=True)
 
 
 def check_writable(path: Path) -> None:
@@ -91,14 +144,27 @@ def open_new_folder(path: str | Path | None, prefix: str, own_files: Iterable[st
     """A folder for a new run: `path` must be missing or empty, unless `force`, which
     removes the files a previous run of the same command left there (`own_files`) and
     nothing else. ConfigError otherwise, naming the way out."""
-    if path is not None and Path(path).is_dir() and any(Path(path).iterdir()):
-        if not force:
-            raise ConfigError(f"{path} is not empty: choose another --out{resume_hint}, or "
-                              f"replace the run in it with --force")
-        for name in own_files:  # a name or a glob pattern (flight-resume-*.rrd)
-            for target in Path(path).glob(name):
-                if target.is_dir():
-                    shutil.rmtree(target)
-                else:
-                    target.unlink(missing_ok=True)
-    return open_folder(path, prefix)
+    made = False
+    if path is not None and Path(path).is_dir():
+        made = lock_folder(Path(path))  # a folder another command writes: refused by pid
+    try:
+        if path is not None and Path(path).is_dir() and any(
+                p.name != LOCK_FILE for p in Path(path).iterdir()):
+            if not force:
+                raise ConfigError(f"{path} is not empty: choose another --out{resume_hint}, "
+                                  f"or replace the run in it with --force")
+            for name in own_files:  # a name or a glob pattern (flight-resume-*.rrd)
+                for target in Path(path).glob(name):
+                    if target.is_dir():
+                        shutil.rmtree(target)
+                    else:
+                        target.unlink(missing_ok=True)
+        folder = open_folder(path, prefix)
+    except BaseException:
+        if path is not None:
+            release_folder(Path(path))
+            if made:
+                (Path(path) / LOCK_FILE).unlink(missing_ok=True)
+        raise
+    folder.made_lock = folder.made_lock or made
+    return folder

@@ -1,0 +1,89 @@
+"""One writer per run folder: a second process's command on a folder another holds is
+refused in one line naming the holder's pid; the lock dies with its process."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from flight.cli import main
+from flight.output.run_folder import LOCK_FILE
+
+HOLDER = """
+import sys, time
+from pathlib import Path
+from flight.output.run_folder import open_folder
+open_folder(Path(sys.argv[1]), "x")
+print("locked", flush=True)
+time.sleep(600)
+"""
+FLY = ["fly", "--link", "kinematic", "--terrain", "two_pits", "--planner", "random",
+       "--quiet", "--rerun", "off"]
+
+
+@pytest.fixture
+def held(tmp_path):
+    """A folder whose writer lock another live process holds; yields (folder, process)."""
+    folder = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(folder)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"  # the event: it holds the lock
+        yield folder, proc
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+@pytest.mark.parametrize("argv", [
+    [*FLY, "--steps", "1", "--out", "{out}"],
+    [*FLY, "--steps", "1", "--out", "{out}", "--force"],
+    ["experiment", "--planners", "random", "--trials", "1", "--steps", "1", "--quiet",
+     "--out", "{out}"],
+], ids=["fly", "fly --force", "experiment"])
+def test_a_second_writer_is_refused_by_the_holders_pid(held, capsys, argv):
+    folder, proc = held
+    capsys.readouterr()
+    assert main([a.format(out=folder) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"in use by another bopomdp command (pid {proc.pid})" in err
+    assert sorted(p.name for p in folder.iterdir()) == [LOCK_FILE]  # nothing written
+
+
+def test_fly_resume_of_a_held_folder_is_refused_and_the_lock_dies_with_its_holder(tmp_path,
+                                                                                  capsys):
+    folder = tmp_path / "run"
+    assert main([*FLY, "--steps", "1", "--out", str(folder)]) == 0
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.name != LOCK_FILE}
+    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(folder)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        capsys.readouterr()
+        assert main(["fly", "--resume", str(folder), "--steps", "2", "--quiet"]) == 2
+        assert f"pid {proc.pid}" in capsys.readouterr().err
+        after = {p.name: p.read_bytes() for p in folder.iterdir() if p.name != LOCK_FILE}
+        assert after == before  # the held run untouched
+    finally:
+        proc.kill()
+        proc.wait()
+    # Killed, its lock is gone with it (the kernel drops a dead process's flock).
+    assert main(["fly", "--resume", str(folder), "--steps", "2", "--quiet"]) == 0
+
+
+def test_experiment_resume_of_a_held_folder_is_refused(tmp_path, capsys):
+    folder = tmp_path / "exp"
+    assert main(["experiment", "--planners", "random", "--trials", "1", "--steps", "1",
+                 "--quiet", "--out", str(folder)]) == 0
+    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(folder)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        capsys.readouterr()
+        assert main(["experiment", "--resume", str(folder), "--quiet"]) == 2
+        assert f"pid {proc.pid}" in capsys.readouterr().err
+    finally:
+        proc.kill()
+        proc.wait()
