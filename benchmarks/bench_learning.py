@@ -2,7 +2,7 @@
 one run on the same warm worker pool.
 
 Run: .venv/bin/python benchmarks/bench_learning.py [--trials 10] [--steps 50] [--rounds 2]
-Each round runs the default experiment's four planners for `trials` trials with hyper
+Each round runs the default experiment's planners for `trials` trials with hyper
 "fixed" and then "learned" (alternating the order between rounds, as this VM's speed drifts),
 and prints each wall time, the ratio learned / fixed, and both extrapolated to the default
 50 trials. Start-up (worker processes, imports, the terrain) is excluded by a warm-up.

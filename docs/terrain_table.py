@@ -16,18 +16,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from flight.experiments.outputs import display_name, format_interval  # noqa: E402
+from flight.experiments.outputs import (  # noqa: E402
+    display_name,
+    format_difference,
+    interval_verdict,
+)
 
 METRICS = {"rmse": "RMSE, m", "wrmse": "WRMSE, m", "mnll": "MNLL, nats"}
-
-
-def verdict(entry: dict) -> str:
-    lo, hi = entry["ci95"]
-    if lo is not None and lo > 0:
-        return "worse"
-    if hi is not None and hi < 0:
-        return "better"
-    return ""
 
 
 def rows_of(folders: list[Path]) -> list[tuple[str, str, dict]]:
@@ -54,9 +49,9 @@ def main(folders: list[Path]) -> str:
             cells = []
             for b in baselines:
                 e = paired[f"bopomdp_vs_{b}"][f"{metric}_diff"]
-                v = verdict(e)
+                v = interval_verdict(e)
                 counts[(metric, b, v)] = counts.get((metric, b, v), 0) + 1
-                cells.append(format_interval(e) + (f" ({v})" if v else ""))
+                cells.append(format_difference(e))
             n = paired[f"bopomdp_vs_{baselines[0]}"]["n"]
             lines.append(f"| {terrain} | {n} | " + " | ".join(cells) + " |")
         lines.append("")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 from flight.config import ConfigError
 from flight.mission.streams import terrain_stream
 from twin.models.terrain_gen import make_terrain
@@ -51,11 +53,10 @@ def run(args: argparse.Namespace, signing_key: bytes | None) -> int:
         raise ConfigError(f"--autopilot must be one of {', '.join(AUTOPILOTS)}, got "
                           f"{args.autopilot!r}")
     terrain = make_terrain(args.terrain, terrain_stream(args.seed), args.terrain_size)
-    if start is not None:
-        (x0, x1), (y0, y1) = terrain.x_range, terrain.y_range
-        if not (x0 <= start[0] <= x1 and y0 <= start[1] <= y1):
-            raise ConfigError(f"--start {start[0]:g},{start[1]:g} lies outside the terrain "
-                              f"(x {x0:g} to {x1:g} m, y {y0:g} to {y1:g} m)")
+    if start is not None and not terrain.contains(np.array(start))[0]:
+        x0, x1, y0, y1 = terrain.bounds
+        raise ConfigError(f"--start {start[0]:g},{start[1]:g} lies outside the terrain "
+                          f"(x {x0:g} to {x1:g} m, y {y0:g} to {y1:g} m)")
 
     def ready() -> None:  # once it listens: a script may wait for this line
         print(f"sitl: {args.terrain} twin as {args.autopilot} on udp {args.host}:{args.port} "

@@ -222,16 +222,22 @@ def sweep_markdown(rows: Iterable[dict[str, Any]], spec: SweepSpec) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _difference(entry: dict[str, Any]) -> str:
-    """A paired difference "mean ± half-width", marked where its 95 % interval excludes 0
-    (lower is better for the map errors it is used for)."""
-    text_ = format_interval(entry)
+def interval_verdict(entry: dict[str, Any]) -> str:
+    """"worse", "better" or "" for a paired difference of a lower-is-better metric: whether
+    its 95 % interval lies wholly above or below 0."""
     lo, hi = entry["ci95"]
     if lo is not None and lo > 0:
-        return f"{text_} (worse)"
+        return "worse"
     if hi is not None and hi < 0:
-        return f"{text_} (better)"
-    return text_
+        return "better"
+    return ""
+
+
+def format_difference(entry: dict[str, Any]) -> str:
+    """A paired difference "mean ± half-width", with its verdict where its 95 % interval
+    excludes 0."""
+    verdict = interval_verdict(entry)
+    return format_interval(entry) + (f" ({verdict})" if verdict else "")
 
 
 def versus_markdown(cells: dict[str, dict[str, Any]]) -> str:
@@ -248,7 +254,7 @@ def versus_markdown(cells: dict[str, dict[str, Any]]) -> str:
     for name, doc in cells.items():
         for key, entry in doc.get("paired", {}).items():
             other = key.removeprefix("bopomdp_vs_")
-            diffs = [_difference(entry[f"{m}_diff"]) for m in ("rmse", "wrmse", "mnll")]
+            diffs = [format_difference(entry[f"{m}_diff"]) for m in ("rmse", "wrmse", "mnll")]
             lines.append(f"| {name} | {display_name(other)} | {entry['n']} | "
                          + " | ".join(diffs) + " |")
     return "\n".join(lines) + "\n"

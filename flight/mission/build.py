@@ -105,9 +105,7 @@ def check_altitude(config: MissionConfig, terrain: Terrain) -> None:
     if config.altitude < top + MIN_CLEARANCE_M:
         raise MissionError(f"flight altitude {config.altitude} m is below the terrain "
                            f"(highest point {top:.3f} m) plus {MIN_CLEARANCE_M} m clearance")
-    if config.start is not None:
-        (x0, x1), (y0, y1) = terrain.x_range, terrain.y_range
-        x, y = config.start[0], config.start[1]
-        if not (x0 <= x <= x1 and y0 <= y <= y1):
-            raise MissionError(f"start ({x:g}, {y:g}) m lies outside the terrain (x {x0:g} "
-                               f"to {x1:g} m, y {y0:g} to {y1:g} m)")
+    if config.start is not None and not terrain.contains(np.array(config.start[:2]))[0]:
+        x0, x1, y0, y1 = terrain.bounds
+        raise MissionError(f"start ({config.start[0]:g}, {config.start[1]:g}) m lies outside "
+                           f"the terrain (x {x0:g} to {x1:g} m, y {y0:g} to {y1:g} m)")

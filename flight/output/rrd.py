@@ -6,15 +6,16 @@ from __future__ import annotations
 from pathlib import Path
 
 RECORDING, RESUMED_RECORDING = "flight.rrd", "flight-resume.rrd"
+_RESUMED_STEM = RESUMED_RECORDING.removesuffix(".rrd")
 
 
 def _resume_number(path: Path) -> int:
     """1 for flight-resume.rrd, N for flight-resume-N.rrd, 0 for anything else."""
     stem = path.name.removesuffix(".rrd")
-    if stem == RESUMED_RECORDING.removesuffix(".rrd"):
+    if stem == _RESUMED_STEM:
         return 1
     head, _, n = stem.rpartition("-")
-    return int(n) if head == "flight-resume" and n.isdigit() and int(n) >= 2 else 0
+    return int(n) if head == _RESUMED_STEM and n.isdigit() and int(n) >= 2 else 0
 
 
 def recordings_of(run: Path) -> list[Path]:
@@ -23,7 +24,7 @@ def recordings_of(run: Path) -> list[Path]:
     `run` may be an .rrd file."""
     if run.is_file():
         return [run]
-    resumed = sorted((p for p in run.glob("flight-resume*.rrd") if _resume_number(p)),
+    resumed = sorted((p for p in run.glob(f"{_RESUMED_STEM}*.rrd") if _resume_number(p)),
                      key=_resume_number)
     return [p for p in (run / RECORDING,) if p.is_file()] + resumed
 
@@ -34,7 +35,7 @@ def next_recording(run: Path, resumed: bool) -> Path:
     if not resumed:
         return run / RECORDING
     n = max((_resume_number(p) for p in recordings_of(run)), default=0)
-    return run / (RESUMED_RECORDING if n == 0 else f"flight-resume-{n + 1}.rrd")
+    return run / (RESUMED_RECORDING if n == 0 else f"{_RESUMED_STEM}-{n + 1}.rrd")
 
 
 def recording_complete(path: Path) -> bool:

@@ -67,10 +67,10 @@ class RunFolder:
     written: names of the files this command put there, removed by `discard` if the folder
     was not made here."""
 
-    def __init__(self, path: Path, created: bool, lock: bool = True) -> None:
+    def __init__(self, path: Path, created: bool) -> None:
         self.path, self.created = path, created
         self.written: set[str] = set()
-        self.made_lock = lock_folder(path) if lock else False
+        self.made_lock = lock_folder(path)  # whether this command made the lock file
 
     def __truediv__(self, name: str) -> Path:
         return self.path / name
@@ -135,8 +135,9 @@ def open_folder(path: str | Path | None, prefix: str) -> RunFolder:
     except OSError as exc:
         raise OSError(f"cannot write to output folder {path}: {exc.strerror or exc}") \
             from None
+    folder = RunFolder(path, created)  # the lock first: nothing is written into a held folder
     check_writable(path)
-    return RunFolder(path, created)
+    return folder
 
 
 def open_new_folder(path: str | Path | None, prefix: str, own_files: Iterable[str] = (),
@@ -144,27 +145,19 @@ def open_new_folder(path: str | Path | None, prefix: str, own_files: Iterable[st
     """A folder for a new run: `path` must be missing or empty, unless `force`, which
     removes the files a previous run of the same command left there (`own_files`) and
     nothing else. ConfigError otherwise, naming the way out."""
-    made = False
-    if path is not None and Path(path).is_dir():
-        made = lock_folder(Path(path))  # a folder another command writes: refused by pid
+    folder = open_folder(path, prefix)  # locked: a folder another command writes is refused
     try:
-        if path is not None and Path(path).is_dir() and any(
-                p.name != LOCK_FILE for p in Path(path).iterdir()):
+        if not folder.created and any(p.name != LOCK_FILE for p in folder.path.iterdir()):
             if not force:
                 raise ConfigError(f"{path} is not empty: choose another --out{resume_hint}, "
                                   f"or replace the run in it with --force")
             for name in own_files:  # a name or a glob pattern (flight-resume-*.rrd)
-                for target in Path(path).glob(name):
+                for target in folder.path.glob(name):
                     if target.is_dir():
                         shutil.rmtree(target)
                     else:
                         target.unlink(missing_ok=True)
-        folder = open_folder(path, prefix)
     except BaseException:
-        if path is not None:
-            release_folder(Path(path))
-            if made:
-                (Path(path) / LOCK_FILE).unlink(missing_ok=True)
+        folder.discard()  # the lock released, and its file removed if this made it
         raise
-    folder.made_lock = folder.made_lock or made
     return folder
