@@ -27,6 +27,11 @@ class KinematicLink:
     speed: constant ground speed along the splines, m/s (> 0); it only sets the time stamps.
     """
 
+    # Started at the same pose with the same Generator, the same actions give the same
+    # readings bit for bit: a resumed flight replays its logged steps on it
+    # (flight.mission.replay).
+    replayable = True
+
     def __init__(self, terrain: Terrain, noise_std: float, rng: np.random.Generator,
                  speed: float = 1.0) -> None:
         if not (np.isfinite(noise_std) and noise_std >= 0):

@@ -35,6 +35,11 @@ class TwinLink:
     quadrotor's) and faults (its FaultInjector or None).
     """
 
+    # A simulation: started at the same pose with the same Generator, the same actions give
+    # the same physics, estimate and readings bit for bit (MuJoCo is deterministic on one
+    # machine), so a resumed flight replays its logged steps on it (flight.mission.replay).
+    replayable = True
+
     def __init__(self, terrain: Terrain, altitude: float, rng: np.random.Generator,
                  config: TwinConfig | None = None, faults: Sequence[FaultSpec] = ()) -> None:
         self.config = config if config is not None else TwinConfig()

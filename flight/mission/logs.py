@@ -25,7 +25,7 @@ import math
 from pathlib import Path
 
 from flight.links.protocol import RangeSamples
-from flight.output.durable import AppendLog
+from flight.output.durable import AppendLog, write_atomic
 from planner.actions import Pose
 
 OBSERVATION_COLUMNS = ("step", "t", "x", "y", "z", "range_m", "valid")
@@ -99,3 +99,13 @@ class StepLog:
 
     def close(self) -> None:
         self._log.close()
+
+
+def drop_rows_after(path: str | Path, step: int) -> None:
+    """Rewrite observations.csv without its rows of steps after `step` (those of a step a
+    kill cut short, which a replayable link flies and logs again), atomically; the rows
+    kept are the same bytes."""
+    path = Path(path)
+    lines = path.read_bytes().splitlines(keepends=True)
+    kept = lines[:1] + [ln for ln in lines[1:] if int(ln.split(b",", 1)[0]) <= step]
+    write_atomic(path, b"".join(kept))

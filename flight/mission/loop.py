@@ -30,11 +30,12 @@ import numpy as np
 
 from flight.links.failsafe import FailsafeError
 from flight.links.protocol import DroneLink, RangeSamples
-from flight.mission.build import MissionError, check_altitude, make_action_set, make_belief
+from flight.mission.build import check_altitude, make_action_set, make_belief
 from flight.mission.config import MissionConfig
-from flight.mission.defence import DefenceConfig, screen, wait_for_pose
+from flight.mission.defence import REASONS, DefenceConfig, screen, wait_for_pose
 from flight.mission.guard import MissionGuard
-from flight.mission.logs import ObservationLog, StepLog
+from flight.mission.logs import ObservationLog, StepLog, drop_rows_after
+from flight.mission.replay import replay, replayable
 from flight.mission.resume import ResumeState
 from planner.actions import Action, Pose
 from planner.gp import GaussianProcess
@@ -116,8 +117,11 @@ class MissionResult:
     status: "completed"; "failed_safe" when the pose stayed unusable past the defence's
         max_hold (the caller lands); "time_limit" (the guard); or a failsafe's kind
         ("link_lost", "low_altitude", "geofence_breach").
-    rejected: readings the defence kept out of the belief, by reason.
+    rejected: readings the defence kept out of the belief, by reason, over the whole log
+        (a resumed flight's logged steps included).
     reason: why the mission stopped early, one line ("" when it completed).
+    replay_mismatch: a resumed flight on a replayable link: the first logged step that
+        flying it again did not reproduce (flight.mission.replay), 0 when none.
     """
 
     start: Pose
@@ -133,6 +137,7 @@ class MissionResult:
     status: str = "completed"
     rejected: dict[str, int] = field(default_factory=dict)
     reason: str = ""
+    replay_mismatch: int = 0
 
 
 def evaluate(belief: GaussianProcess, terrain: Terrain, config: MissionConfig) -> dict[str, float]:
@@ -167,9 +172,10 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
 
     defence: readings are screened (rejected ones logged but kept out of the belief) and the
     mission holds while the pose is unusable (status "failed_safe" when it stays so; the
-    caller lands). resume: continue a run (flight.mission.resume): its accepted
-    observations rebuild the belief, the vehicle starts at its last end pose, the steps go
-    on from its count (with the hyper-parameters it had learned). guard: stop planning once
+    caller lands). resume: continue a run (flight.mission.resume) from where its logs stop,
+    by replaying them (flight.mission.replay: a simulated link flies the logged steps again,
+    the belief and learner take their readings step by step), so that it goes on as a
+    flight never killed; the steps go on from its count. guard: stop planning once
     it says so (the time limit: hold, status "time_limit"). learner: refits the belief
     after each step (flight.mission.build.make_learner; None keeps it fixed). A
     FailsafeError from the link (link lost, too low, geofence) stops the mission too: hold,
@@ -177,31 +183,40 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
     """
     check_altitude(config, terrain)
     actions = make_action_set(config, terrain)
-    if resume is not None:
+    if resume is not None and resume.start is not None:
         start = resume.start
     elif config.start is not None:
         start = Pose(*config.start)
     else:
         start = draw_start_pose(terrain, config.margin, rng)
     belief = make_belief(config)
+    again = resume is not None and replayable(link)  # the link flies the logged steps again
+    if out_dir is not None and again and resume.cut is not None:
+        drop_rows_after(Path(out_dir) / OBSERVATIONS_FILE, resume.step)
     log = (ObservationLog(Path(out_dir) / OBSERVATIONS_FILE, screened=defence is not None)
            if out_dir is not None else None)
     path = [(start.x, start.y, start.heading)]
     rewards: list[float] = []
     times: list[float] = []
     fit_times: list[float] = []
-    first, fly_from = 1, start
-    if resume is not None:
-        path, rewards, times, fit_times = _restore(resume, belief, planner, learner)
-        first, fly_from = resume.step + 1, resume.pose
-    total = float(np.sum(rewards)) if rewards else 0.0
+    # A real vehicle goes on from its last logged pose; a replayable one starts again.
+    fly_from = resume.pose if resume is not None and resume.pose and not again else start
+    first, total, mismatch = 1, 0.0, 0
     steps_log = StepLog(Path(out_dir) / STEPS_FILE) if out_dir is not None else None
-    status, rejected, last_range, reason = "completed", {}, math.nan, ""
+    status, last_range, reason = "completed", math.nan, ""
+    rejected = {r: 0 for r in REASONS} if defence is not None else {}
     t_mission = time.monotonic()
     try:
         link.start(fly_from, config.altitude)
-        if steps_log is not None and resume is None:
+        if steps_log is not None and (resume is None or resume.start is None):
             steps_log.write(0, start)
+        if resume is not None:
+            t_replay = time.monotonic()
+            done = replay(resume, start, link, belief, planner, learner, actions, defence)
+            t_mission += time.monotonic() - t_replay  # the time limit counts flying only
+            path, rewards, times = done.path, done.rewards, done.planning_time_s
+            fit_times, total, last_range = done.fit_time_s, done.accumulated, done.last_range
+            rejected, mismatch, first = done.rejected, done.mismatch, resume.step + 1
         for step in range(first, config.steps + 1):
             if guard is not None and guard.should_stop(step, time.monotonic() - t_mission):
                 status, reason = guard.status, guard.stop_reason
@@ -222,7 +237,7 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
                 screening = screen(belief, samples, defence, config.gp_noise_var, last_range)
                 last_range = screening.last_range
                 for key, count in screening.counts().items():
-                    rejected[key] = rejected.get(key, 0) + count
+                    rejected[key] += count
             if log is not None:
                 log.write(step, samples, screening)
             if screening is not None:
@@ -274,7 +289,8 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
                          accumulated=np.cumsum(rewards_a), planning_time_s=np.asarray(times),
                          fit_time_s=np.asarray(fit_times),
                          samples_xy=sx, samples_z=sz, metrics=evaluate(belief, terrain, config),
-                         belief=belief, status=status, rejected=rejected, reason=reason)
+                         belief=belief, status=status, rejected=rejected, reason=reason,
+                         replay_mismatch=mismatch)
 
 
 def belief_state(belief: GaussianProcess, learner: HyperLearner | None) -> dict | None:
@@ -286,31 +302,3 @@ def belief_state(belief: GaussianProcess, learner: HyperLearner | None) -> dict 
     return {"theta": [float(v) for v in belief.kernel.theta], "noise_var": belief.noise_var,
             "mean": [belief.prior_mean, *map(float, belief.prior_slope)],
             "fits": learner.fits}
-
-
-def _restore(resume: ResumeState, belief: GaussianProcess, planner,
-             learner: HyperLearner | None
-             ) -> tuple[list[tuple[float, ...]], list[float], list[float], list[float]]:
-    """Bring a resumed mission back to where it stopped: the belief gets the learned
-    hyper-parameters and prior mean of its last step, then the accepted observations; the
-    planner its random state, the learner its fit count; returns (path, rewards, planning
-    times, fit times)."""
-    state = resume.belief_state
-    if learner is not None and state is not None:
-        try:
-            belief.set_hyperparameters(belief.kernel.with_theta(state["theta"]),
-                                       float(state["noise_var"]))
-            belief.set_prior_mean(float(state["mean"][0]), state["mean"][1:])
-            learner.fits = int(state["fits"])
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise MissionError(f"cannot restore the learned belief: {exc}") from None
-    if len(resume.z):
-        belief.add(resume.xy, resume.z)
-    if resume.rng_state is not None and hasattr(planner, "rng"):
-        try:
-            planner.rng.bit_generator.state = resume.rng_state
-        except (TypeError, KeyError, ValueError) as exc:
-            raise MissionError(f"cannot restore the planner's random state: {exc}") from None
-    return ([tuple(map(float, row)) for row in resume.path],
-            [float(r) for r in resume.rewards], list(resume.planning_time_s),
-            list(resume.fit_time_s))

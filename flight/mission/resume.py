@@ -1,11 +1,12 @@
-"""Resuming a flight: reading its run folder back (flight.mission.logs writes the logs).
+"""Resuming a flight: reading its run folder back (flight.mission.logs writes the logs;
+flight.mission.replay brings the mission back to where they stop).
 
-`bopomdp fly` writes run.json (the mission config, link and faults) before flying.
-`load_resume(run_dir)` rebuilds a `ResumeState`: the belief's observations are every
-accepted row of observations.csv (rows of a step that was cut short are real readings
-and are kept: nothing measured is lost; that step is flown again); the step count, path,
-rewards and planner state come from steps.csv; the vehicle restarts at the last logged
-end pose. Any malformed file is a ResumeError (one line).
+`bopomdp fly` writes run.json (the whole flight's configuration: the mission config, link and
+faults) before flying. `load_resume(run_dir)` reads the logs into a `ResumeState`: the start
+pose and every finished step of steps.csv with that step's rows of observations.csv, and the
+rows of a step that was cut short (logged before its steps.csv row). A flight killed before
+its start row has no start: it starts again as a new one would. Any malformed or
+inconsistent file is a ResumeError (one line).
 """
 
 from __future__ import annotations
@@ -14,12 +15,13 @@ import csv
 import io
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from flight.mission.defence import REASONS
 from flight.mission.logs import OBSERVATION_COLUMNS, SCREENED_COLUMNS, STEP_COLUMNS
 from flight.output.durable import write_atomic
 from planner.actions import Pose
@@ -32,30 +34,109 @@ class ResumeError(ValueError):
 
 
 @dataclass(frozen=True)
+class LoggedReadings:
+    """One step's rows of observations.csv, as logged (floats read back bit for bit).
+
+    xy: ground points, m, (n, 2). z: heights, m, (n,). valid: the sensor's flag, (n,) bool.
+    t: times, s, (n,). range_m: raw ranges, m, (n,). accepted: whether each reached the
+    belief, (n,) bool. reason: "" where accepted, else the defence's reason, (n,) str.
+    """
+
+    xy: np.ndarray
+    z: np.ndarray
+    valid: np.ndarray
+    t: np.ndarray
+    range_m: np.ndarray
+    accepted: np.ndarray
+    reason: np.ndarray
+
+    @classmethod
+    def of(cls, rows: list[dict[str, Any]]) -> LoggedReadings:
+        """From read_observations' records of one step."""
+        return cls(np.array([[r["x"], r["y"]] for r in rows], dtype=float).reshape(-1, 2),
+                   np.array([r["z"] for r in rows], dtype=float),
+                   np.array([r["valid"] == 1 for r in rows], dtype=bool),
+                   np.array([r["t"] for r in rows], dtype=float),
+                   np.array([r["range_m"] for r in rows], dtype=float),
+                   np.array([r["accepted"] == 1 for r in rows], dtype=bool),
+                   np.array([r["reason"] for r in rows], dtype=str))
+
+    @property
+    def good(self) -> tuple[np.ndarray, np.ndarray]:
+        """The accepted readings: (xy (k, 2), z (k,))."""
+        return self.xy[self.accepted], self.z[self.accepted]
+
+    @property
+    def last_range(self) -> float:
+        """The last finite range, m, or NaN (the defence's stuck check carries it on)."""
+        finite = self.range_m[np.isfinite(self.range_m)]
+        return float(finite[-1]) if len(finite) else math.nan
+
+    def counts(self) -> dict[str, int]:
+        """Rejected readings by reason (every reason, zeros included)."""
+        return {r: int(np.sum(self.reason == r)) for r in REASONS}
+
+
+@dataclass(frozen=True)
+class LoggedStep:
+    """One finished step of steps.csv. action_end: the chosen action's end pose. end: the
+    estimated pose after it. reward, accumulated: as logged. planning_time_s, fit_time_s:
+    wall times, s. readings: its rows of observations.csv."""
+
+    step: int
+    action_end: Pose
+    end: Pose
+    reward: float
+    accumulated: float
+    planning_time_s: float
+    fit_time_s: float
+    readings: LoggedReadings
+
+
+@dataclass(frozen=True)
 class ResumeState:
     """Where a run stopped.
 
-    step: steps finished (>= 0). start: the mission's start pose. pose: the estimated pose
-    after the last finished step (the start pose if none). path: estimated poses, (step+1, 3)
-    (x m, y m, heading rad). rewards, planning_time_s: per finished step, (step,).
-    xy: accepted observations' ground points, m, (n, 2). z: their heights, m, (n,).
-    rows: rows in observations.csv. rng_state: the planner Generator's state, or None.
-    belief_state: the learned belief's state after the last finished step
-    (flight.mission.loop.belief_state), or None. fit_time_s: the learner's time per step.
+    step: steps finished (>= 0). start: the mission's start pose, or None when the flight
+    was killed before it logged one (it then starts as a new flight would). steps: the
+    finished steps, (step,). cut: the rows of step + 1, logged before a kill cut that step
+    short, or None. rows: rows in observations.csv. rng_state: the planner Generator's state
+    after the last finished step, or None. belief_state: the learned belief's state then
+    (flight.mission.loop.belief_state), or None.
     """
 
     step: int
-    start: Pose
-    pose: Pose
-    path: np.ndarray
-    rewards: np.ndarray
-    planning_time_s: np.ndarray
-    xy: np.ndarray
-    z: np.ndarray
+    start: Pose | None
+    steps: tuple[LoggedStep, ...]
+    cut: LoggedReadings | None
     rows: int
     rng_state: dict | None
     belief_state: dict | None = None
-    fit_time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def pose(self) -> Pose | None:
+        """The estimated pose after the last finished step (the start if none)."""
+        return self.steps[-1].end if self.steps else self.start
+
+    @property
+    def path(self) -> np.ndarray:
+        """The start and every finished step's end pose (x m, y m, heading rad), (step+1, 3)
+        ((0, 3) without a start)."""
+        poses = ([self.start] if self.start is not None else []) + [s.end for s in self.steps]
+        return np.array([[p.x, p.y, p.heading] for p in poses], dtype=float).reshape(-1, 3)
+
+    @property
+    def xy(self) -> np.ndarray:
+        """Every accepted reading's ground point (the cut-short step's included), m, (n, 2)."""
+        return np.concatenate([r.good[0] for r in self._readings()] + [np.zeros((0, 2))])
+
+    @property
+    def z(self) -> np.ndarray:
+        """Their heights, m, (n,)."""
+        return np.concatenate([r.good[1] for r in self._readings()] + [np.zeros(0)])
+
+    def _readings(self) -> list[LoggedReadings]:
+        return [s.readings for s in self.steps] + ([self.cut] if self.cut is not None else [])
 
 
 def _float(text: str, what: str, where: str) -> float:
@@ -122,7 +203,11 @@ def _json_object(text: str, what: str, where: str) -> dict | None:
 
 
 def read_steps(path: Path) -> list[dict[str, Any]]:
-    """The rows of steps.csv, checked: header, step numbers 0, 1, 2, ..., finite poses."""
+    """The rows of steps.csv, checked: header, step numbers 0, 1, 2, ..., finite poses.
+    No rows (the file missing, empty or only its header: a flight killed before it logged
+    its start) is an empty list."""
+    if not path.exists() or (path.is_file() and path.stat().st_size == 0):
+        return []
     _, records = _records(path, (STEP_COLUMNS,))
     out = []
     for where, rec in records:
@@ -139,13 +224,14 @@ def read_steps(path: Path) -> list[dict[str, Any]]:
         for key in ("rng_state", "belief_state"):
             rec[key] = _json_object(rec[key], key, where)
         out.append(rec)
-    if not out:
-        raise ResumeError(f"{path}: no start row (step 0)")
     return out
 
 
 def read_observations(path: Path) -> tuple[list[str], list[dict[str, Any]]]:
-    """The rows of observations.csv, checked against one of the known headers."""
+    """The rows of observations.csv, checked against one of the known headers (no rows when
+    the file is missing or empty: a flight killed before it opened its log)."""
+    if not path.exists() or (path.is_file() and path.stat().st_size == 0):
+        return [], []
     header, records = _records(path, (OBSERVATION_COLUMNS, SCREENED_COLUMNS))
     out = []
     for where, rec in records:
@@ -163,6 +249,12 @@ def read_observations(path: Path) -> tuple[list[str], list[dict[str, Any]]]:
                 raise ResumeError(f"{where}: accepted must be 0 or 1")
         else:
             rec["accepted"] = int(rec["valid"] == 1 and math.isfinite(rec["z"]))
+        if "reason" not in rec:
+            rec["reason"] = "" if rec["accepted"] else "invalid"
+        elif rec["accepted"] != (rec["reason"] == ""):
+            raise ResumeError(f"{where}: reason {rec['reason']!r} disagrees with accepted")
+        elif rec["reason"] and rec["reason"] not in REASONS:
+            raise ResumeError(f"{where}: unknown reason {rec['reason']!r}")
         if rec["accepted"] and not all(math.isfinite(rec[k]) for k in ("x", "y", "z")):
             raise ResumeError(f"{where}: an accepted observation is not finite")
         out.append(rec)
@@ -177,22 +269,32 @@ def load_resume(run_dir: str | Path) -> ResumeState:
     steps = read_steps(run_dir / "steps.csv")
     _, obs = read_observations(run_dir / "observations.csv")
     done = len(steps) - 1
+    if not steps and obs:
+        raise ResumeError(f"{run_dir}: observations.csv has readings but steps.csv has no "
+                          f"start row (step 0)")
     late = [r["step"] for r in obs if r["step"] > done + 1]
     if late:
         raise ResumeError(f"{run_dir}: observations.csv has step {late[0]} but steps.csv "
-                          f"ends at step {done}")
-    acc = [r for r in obs if r["accepted"]]
-    xy = np.array([[r["x"], r["y"]] for r in acc], dtype=float).reshape(-1, 2)
-    z = np.array([r["z"] for r in acc], dtype=float)
-    path = np.array([[s["end_x"], s["end_y"], s["end_heading"]] for s in steps])
-    start = Pose(*map(float, path[0]))
-    return ResumeState(step=done, start=start, pose=Pose(*map(float, path[-1])), path=path,
-                       rewards=np.array([s["reward"] for s in steps[1:]], dtype=float),
-                       planning_time_s=np.array([s["planning_time_s"] for s in steps[1:]],
-                                                dtype=float),
-                       xy=xy, z=z, rows=len(obs), rng_state=steps[-1]["rng_state"],
-                       belief_state=steps[-1]["belief_state"],
-                       fit_time_s=np.array([s["fit_time_s"] for s in steps[1:]], dtype=float))
+                          f"ends at step {max(done, 0)}")
+    if any(b["step"] < a["step"] for a, b in zip(obs, obs[1:], strict=False)):
+        raise ResumeError(f"{run_dir}: observations.csv is not in step order")
+    by_step: dict[int, list[dict[str, Any]]] = {}
+    for rec in obs:
+        by_step.setdefault(rec["step"], []).append(rec)
+    finished = tuple(
+        LoggedStep(s["step"], Pose(s["action_end_x"], s["action_end_y"],
+                                   s["action_end_heading"]),
+                   Pose(s["end_x"], s["end_y"], s["end_heading"]), s["reward"],
+                   s["accumulated"], s["planning_time_s"], s["fit_time_s"],
+                   LoggedReadings.of(by_step.get(s["step"], [])))
+        for s in steps[1:])
+    cut = by_step.get(done + 1)
+    start = Pose(steps[0]["end_x"], steps[0]["end_y"], steps[0]["end_heading"]) if steps \
+        else None
+    last = steps[-1] if steps else {"rng_state": None, "belief_state": None}
+    return ResumeState(step=max(done, 0), start=start, steps=finished,
+                       cut=LoggedReadings.of(cut) if cut else None, rows=len(obs),
+                       rng_state=last["rng_state"], belief_state=last["belief_state"])
 
 
 # --- run.json ------------------------------------------------------------------------------------
