@@ -136,8 +136,9 @@ def _fly_parser(sub) -> None:
     fly.add_argument("--out", default=None, metavar="DIR",
                      help="run folder, missing or empty (default runs/fly-TIME)")
     fly.add_argument("--force", action="store_true",
-                     help="fly into a --out that holds a previous flight, replacing its files")
-    fly.add_argument("--link", type=_link_kind, default="twin",
+                     help="fly into a --out that holds a finished flight, replacing its files (a "
+                          "flight that did not finish is refused: --resume it)")
+    fly.add_argument("--link", type=_link_kind, default=None,
                      help="kinematic: the paper's ideal point robot; twin: the MuJoCo "
                           "quadrotor (default); or a MAVLink vehicle: mavlink://HOST:PORT, "
                           "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, /dev/TTY:BAUD")
@@ -161,7 +162,9 @@ def _fly_parser(sub) -> None:
                           + " (docs/faults.md)")
     fly.add_argument("--resume", default=None, metavar="RUN_DIR",
                      help="continue the interrupted flight in RUN_DIR (its run.json, "
-                          "steps.csv and observations.csv) to its total number of steps")
+                          "steps.csv and observations.csv) to its total number of steps, "
+                          "writing what an uninterrupted flight would have; mission flags, "
+                          "--config, --link and --fault must equal the recorded ones")
 
 
 def _experiment_parser(sub) -> None:

@@ -1,24 +1,37 @@
-"""Crash safety: SIGKILL a twin flight mid-mission, check the log, resume it to the end."""
+"""Crash safety: a flight SIGKILLed at any step and resumed writes the files of a flight never
+killed (observations.csv byte for byte, steps.csv but for its wall times, the same
+summary.json metrics and counts); a resume is refused when the flags change the recorded
+flight; a killed flight is never replaced."""
 
 from __future__ import annotations
 
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from flight.cli import main
 from flight.mission.resume import ResumeError, load_resume
+from flight.output.run_folder import LOCK_FILE
 
 ROOT = Path(__file__).resolve().parents[1]
-STEPS = 40
+# steps.csv's and summary.json's wall-clock columns and keys: they time this machine, not
+# the flight, so no two runs share them.
+WALL_COLUMNS = ("planning_time_s", "fit_time_s")
+WALL_KEYS = (*WALL_COLUMNS, "wall_time_s", "real_time_factor")
+KINEMATIC = ["fly", "--link", "kinematic", "--rerun", "off", "--quiet", "--seed", "3",
+             "--steps", "12"]
+# The twin with readings lost from sim second 4 for 3 s (steps 2-5 of ~1.3 s each): the
+# defence rejects them, so the counts have something to count.
+TWIN = ["fly", "--link", "twin", "--rerun", "off", "--quiet", "--seed", "4", "--steps", "8",
+        "--fault", "range-dropout"]
 
 
 def _rows(path: Path) -> int:
@@ -29,66 +42,178 @@ def _rows(path: Path) -> int:
         return 0
 
 
-def test_sigkill_mid_mission_then_resume_finishes_every_step(tmp_path, capsys):
-    out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "flight.cli", "fly", "--link", "twin", "--steps", str(STEPS),
-           "--out", str(out), "--rerun", "off", "--quiet", "--seed", "4"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 60.0
+def _files(folder: Path) -> dict[str, bytes]:
+    """Every file of a run folder but its lock (which holds the last writer's pid)."""
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.name != LOCK_FILE}
+
+
+def _steps_without_wall_times(path: Path) -> list[dict]:
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return [{k: v for k, v in r.items() if k not in WALL_COLUMNS} for r in rows]
+
+
+def _summary(path: Path) -> dict:
+    doc = json.loads((path / "summary.json").read_text())
+    return {k: v for k, v in doc.items() if k not in WALL_KEYS}
+
+
+def assert_same_flight(resumed: Path, uninterrupted: Path) -> None:
+    """The resumed folder holds the uninterrupted flight's files (but for wall times)."""
+    assert ((resumed / "observations.csv").read_bytes()
+            == (uninterrupted / "observations.csv").read_bytes())
+    assert (_steps_without_wall_times(resumed / "steps.csv")
+            == _steps_without_wall_times(uninterrupted / "steps.csv"))
+    assert _summary(resumed) == _summary(uninterrupted)
+
+
+def _kill_after(argv: list[str], out: Path, finished: int) -> int:
+    """Run `bopomdp fly` in a child, SIGKILL it once steps.csv holds `finished` steps (the
+    event: the logged row), and return the steps the killed folder holds."""
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *argv, "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        # Wait until three steps are finished (steps.csv: a start row + 3).
-        while _rows(out / "steps.csv") < 4:
+        while _rows(out / "steps.csv") < finished + 1:  # a start row, then one per step
             assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline, "the flight never logged three steps"
-            time.sleep(0.02)
-        before = (out / "observations.csv").read_text().splitlines()
+            time.sleep(0.005)
         os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
+        proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == -signal.SIGKILL  # killed, not finished
-    after = (out / "observations.csv").read_text().splitlines()
-    # Every observation written before the kill is in the log, as whole rows.
-    assert after[:len(before)] == before and len(before) > 1 + 8
-    assert all(len(line.split(",")) == 9 for line in after)
-    state = load_resume(out)
-    assert 3 <= state.step < STEPS
-    assert state.rows == len(after) - 1
+    assert not (out / "summary.json").exists()
+    return load_resume(out).step
 
+
+@pytest.fixture(scope="module")
+def kinematic_reference(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("reference") / "run"
+    assert main([*KINEMATIC, "--out", str(out)]) == 0
+    return out
+
+
+def test_kinematic_flights_killed_at_three_steps_resume_to_the_uninterrupted_files(
+        tmp_path, capsys, kinematic_reference):
+    killed_at = []
+    for finished in (1, 5, 9):
+        out = tmp_path / f"killed-{finished}"
+        killed_at.append(_kill_after(KINEMATIC, out, finished))
+        assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
+        assert "warning" not in capsys.readouterr().err
+        assert_same_flight(out, kinematic_reference)
+    # Three different kill points, each before the end (a kill lands within a step or so
+    # of its row on a loaded machine).
+    assert len(set(killed_at)) == 3 and max(killed_at) < 12, killed_at
+
+
+def _cut(src: Path, dst: Path, steps: int | None, readings_of: int) -> None:
+    """dst: src as a kill would have left it with `steps` finished (None: before the start
+    row) and the readings of steps up to `readings_of` logged: the logs' prefixes (they are
+    append-only), without the files written at the end."""
+    shutil.copytree(src, dst)
+    for name in ("summary.json", "reconstruction.ply", "belief.png"):
+        (dst / name).unlink()
+    lines = (dst / "steps.csv").read_bytes().splitlines(keepends=True)
+    (dst / "steps.csv").write_bytes(b"".join(lines[:1 if steps is None else steps + 2]))
+    lines = (dst / "observations.csv").read_bytes().splitlines(keepends=True)
+    kept = [ln for ln in lines[1:] if int(ln.split(b",")[0]) <= readings_of]
+    (dst / "observations.csv").write_bytes(b"".join(lines[:1] + kept))
+
+
+@pytest.mark.parametrize("steps, readings_of", [(None, 0), (0, 1), (6, 7), (12, 12)],
+                         ids=["before-the-start-row", "step-1-cut-short", "step-7-cut-short",
+                              "finished"])
+def test_every_kill_point_resumes_to_the_uninterrupted_files(tmp_path, capsys,
+                                                             kinematic_reference, steps,
+                                                             readings_of):
+    """Kill points a SIGKILL rarely hits: before the start pose was logged, and after a
+    step's readings were logged but before its steps.csv row (its rows are dropped and the
+    step flown again); and a finished folder, whose resume changes nothing."""
+    out = tmp_path / "run"
+    _cut(kinematic_reference, out, steps, readings_of)
+    assert load_resume(out).step == (steps or 0)
     assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
     capsys.readouterr()
-    final = (out / "observations.csv").read_text().splitlines()
-    assert final[:len(after)] == after  # append-only across the crash
-    with (out / "steps.csv").open() as fh:
-        steps = [int(r["step"]) for r in csv.DictReader(fh)]
-    assert steps == list(range(STEPS + 1))  # each step once, the same total
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == STEPS and summary["steps_flown"] == STEPS
-    assert len(summary["path"]) == STEPS + 1 and summary["status"] == "completed"
-    # The resumed belief holds every accepted row of the whole log.
+    assert_same_flight(out, kinematic_reference)
+
+
+def test_a_twin_flight_with_dropouts_resumes_to_the_uninterrupted_files(tmp_path, capsys):
+    reference = tmp_path / "reference"
+    assert main([*TWIN, "--out", str(reference)]) == 0
+    out = tmp_path / "killed"
+    assert 3 <= _kill_after(TWIN, out, 3) < 8
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert_same_flight(out, reference)
+    # The counts are the log's: every rejected row of observations.csv, by reason.
     with (out / "observations.csv").open() as fh:
-        accepted = sum(r["accepted"] == "1" for r in csv.DictReader(fh))
-    assert summary["observations"] == accepted
-    # Steps after the resume start where the last logged end pose was.
-    path = np.array(summary["path"])
-    np.testing.assert_array_equal(path[:state.step + 1], state.path)
-
-
-def test_resume_of_a_kinematic_run_rebuilds_the_same_belief(tmp_path, capsys):
-    out = tmp_path / "k"
-    base = ["fly", "--link", "kinematic", "--planner", "bopomdp", "--quiet", "--rerun", "off",
-            "--seed", "1"]
-    assert main([*base, "--steps", "3", "--out", str(out)]) == 0
-    first = json.loads((out / "summary.json").read_text())
-    # "Resume" a finished 3-step run to 5 steps: the stored steps and belief carry on.
-    assert main(["fly", "--resume", str(out), "--steps", "5", "--quiet", "--rerun", "off"]) == 0
+        rows = list(csv.DictReader(fh))
+    summary = json.loads((out / "summary.json").read_text())
+    rejected = {r: sum(row["reason"] == r for row in rows) for r in summary["rejected"]}
+    assert summary["rejected"] == rejected and rejected["invalid"] > 0
+    assert summary["observations"] == sum(row["accepted"] == "1" for row in rows)
+    # Resuming the finished folder again rewrites the same summary (no counts reset).
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
     capsys.readouterr()
-    second = json.loads((out / "summary.json").read_text())
-    assert second["steps_flown"] == 5 and second["observations"] == 5 * 8
-    assert second["path"][:4] == first["path"]
-    assert second["rewards"][:3] == first["rewards"]
+    assert_same_flight(out, reference)
+
+
+# --- resume checks -----------------------------------------------------------------------------
+@pytest.mark.parametrize("flags, named", [
+    (["--steps", "20"], "steps (12 recorded, 20 now)"),
+    (["--terrain", "two_pits", "--kappa", "2"], "kappa (10.0 recorded, 2.0 now); terrain "
+                                                "('hills' recorded, 'two_pits' now)"),
+    (["--seed", "5"], "seed (3 recorded, 5 now)"),
+    (["--kernel", "matern52"], "kernel ('rbf' recorded, 'matern52' now)"),
+    (["--link", "twin"], "link ('kinematic' recorded, 'twin' now)"),
+    (["--fault", "range-stuck"], "faults ([] recorded, ['range-stuck"),
+    (["--config", "{toml}"], "iterations (300 recorded, 50 now)"),
+], ids=["steps", "terrain-and-kappa", "seed", "kernel", "link", "fault", "config"])
+def test_a_resume_that_changes_the_flight_is_refused_naming_the_keys(tmp_path, capsys,
+                                                                     kinematic_reference,
+                                                                     flags, named):
+    out = tmp_path / "run"
+    _cut(kinematic_reference, out, 4, 4)
+    before = _files(out)
+    (tmp_path / "m.toml").write_text("iterations = 50\nseed = 3\n")
+    argv = [f.format(toml=tmp_path / "m.toml") for f in flags]
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet", *argv]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"bopomdp: error: cannot resume {out}: the "
+                                                   f"flags change "), lines
+    assert named in lines[0]
+    assert _files(out) == before  # nothing touched
+
+
+def test_flags_equal_to_the_recorded_ones_are_accepted(tmp_path, capsys, kinematic_reference):
+    out = tmp_path / "run"
+    _cut(kinematic_reference, out, 4, 4)
+    (tmp_path / "m.toml").write_text("seed = 3\nsteps = 12\n")
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet", "--steps", "12",
+                 "--seed", "3", "--link", "kinematic", "--kappa", "10", "--terrain", "hills",
+                 "--config", str(tmp_path / "m.toml"), "--time-limit", "600"]) == 0
+    capsys.readouterr()
+    assert_same_flight(out, kinematic_reference)
+
+
+def test_a_killed_flight_is_never_replaced_even_with_force(tmp_path, capsys,
+                                                           kinematic_reference):
+    out = tmp_path / "run"
+    _cut(kinematic_reference, out, 4, 5)
+    before = _files(out)
+    for force in ([], ["--force"]):
+        assert main([*KINEMATIC, "--out", str(out), *force]) == 2
+        lines = capsys.readouterr().err.splitlines()
+        assert lines == [f"bopomdp: error: {out} holds a flight that did not finish (it "
+                         f"stopped before writing summary.json): continue it with --resume "
+                         f"{out}, or choose another --out"]
+        assert _files(out) == before
+    # It resumes to the uninterrupted flight.
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
+    capsys.readouterr()
+    assert_same_flight(out, kinematic_reference)
 
 
 def test_resume_errors(tmp_path):

@@ -2,8 +2,9 @@
 
 Everything that can be refused is checked before the folder is touched: the config, the
 terrain and altitude, the link and its faults, the rerun mode (a live viewer needs the rerun
-binary), the signing key. Then the folder (new, or --force to replace a previous flight's
-files, or --resume to continue one), run.json, the recording, the link, the mission; at the
+binary), the signing key. Then the folder (new, or --force to replace a finished flight's
+files, or --resume to continue one: a flight that did not finish is only ever written by
+--resume), run.json, the recording, the link, the mission; at the
 end summary.json, reconstruction.ply and belief.png (docs/formats.md has every column and
 key). A flight that fails before it measured anything leaves nothing behind.
 """
@@ -11,6 +12,7 @@ key). A flight that fails before it measured anything leaves nothing behind.
 from __future__ import annotations
 
 import contextlib
+import json
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -19,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from flight.config import ConfigError
+from flight.config import ConfigError, known_keys, load_toml, record_differences, reject_unknown
 from flight.links.protocol import DroneLink
 from flight.mission.build import build_planner, check_altitude, make_learner, mission_terrain
 from flight.mission.config import MissionConfig
@@ -54,6 +56,7 @@ SUMMARY, RECONSTRUCTION, BELIEF = "summary.json", "reconstruction.ply", "belief.
 FLY_FILES = (OBSERVATIONS_FILE, STEPS_FILE, RUN_INFO, SUMMARY, RECONSTRUCTION, BELIEF,
              RECORDING, RESUMED_RECORDING, "flight-resume-*.rrd")
 LINK_KINDS = ("kinematic", "twin")  # besides MAVLink addresses
+DEFAULT_LINK = "twin"
 FAILSAFE_STATUSES = ("link_lost", "low_altitude", "geofence_breach")
 DEFAULT_LINK_TIMEOUT_S = 10.0
 
@@ -146,17 +149,13 @@ class FlightPlan:
 
 def plan_flight(args, flags: dict[str, Any], signing_key: bytes | None) -> FlightPlan:
     """Check everything the flags ask for (flags: the mission keys given on the command
-    line). A resumed flight keeps its run.json config, link and, unless --fault is given
-    again, its faults; its flags may still change the mission (e.g. more steps)."""
+    line). A resumed flight is the one its run.json records (`resumed_config`)."""
     faults = tuple(parse_fault(f) for f in args.fault or ())
-    resume, kind = None, args.link
+    resume, kind = None, args.link or DEFAULT_LINK
     if args.resume is not None:
         info = read_run_info(args.resume)
-        if not faults:
-            faults = tuple(parse_fault(f) for f in info.get("faults", []))
-        resume, kind = load_resume(args.resume), info["link"]
-        config = MissionConfig.from_dict(info["config"], source=f"{args.resume}/{RUN_INFO}",
-                                         **flags)
+        config, kind, faults = resumed_config(args, info, flags, faults)
+        resume = load_resume(args.resume)
     elif args.config is not None:
         config = MissionConfig.from_toml(args.config, **flags)
     else:
@@ -169,6 +168,32 @@ def plan_flight(args, flags: dict[str, Any], signing_key: bytes | None) -> Fligh
     viz = viz_config(args.rerun, out, resumed=resume is not None)
     guard = MissionGuard(args.time_limit) if args.time_limit is not None else None
     return FlightPlan(config, terrain, link, faults, resume, viz, guard)
+
+
+def resumed_config(args, info: dict[str, Any], flags: dict[str, Any],
+                   faults: tuple[FaultSpec, ...]
+                   ) -> tuple[MissionConfig, str, tuple[FaultSpec, ...]]:
+    """(config, link, faults) of the flight `info` (run.json) records. A flag, a --config
+    key, --link or --fault that differs from it is a ConfigError naming every differing
+    key: a resumed flight is the recorded one (equal values are accepted). Options of this
+    command only (--time-limit, --link-timeout, --rerun, ...) may change."""
+    source = f"{args.resume}/{RUN_INFO}"
+    recorded = MissionConfig.from_dict(info["config"], source=source)
+    given = load_toml(args.config) if args.config is not None else {}
+    reject_unknown(given, known_keys(MissionConfig), args.config)
+    asked = MissionConfig.from_dict({**recorded.to_dict(), **given}, source=source, **flags)
+    diffs = record_differences(recorded.to_dict(), asked.to_dict())
+    recorded_faults = tuple(parse_fault(f) for f in info.get("faults", []))
+    if args.link is not None and args.link != info["link"]:
+        diffs.append(f"link ({info['link']!r} recorded, {args.link!r} now)")
+    if faults and [str(f) for f in faults] != [str(f) for f in recorded_faults]:
+        diffs.append(f"faults ({[str(f) for f in recorded_faults]} recorded, "
+                     f"{[str(f) for f in faults]} now)")
+    if diffs:
+        raise ConfigError(f"cannot resume {args.resume}: the flags change {'; '.join(diffs)} "
+                          f"(a resumed flight is the recorded one: fly a changed one into "
+                          f"another --out)")
+    return recorded, info["link"], recorded_faults
 
 
 def flight_summary(result: MissionResult, plan: FlightPlan, link: DroneLink,
@@ -210,6 +235,26 @@ def belief_summary(belief) -> dict[str, Any]:
             "prior_slope": [float(v) for v in belief.prior_slope]}
 
 
+def refuse_unfinished_flight(path: Path) -> None:
+    """ConfigError if the folder `path` holds a flight that did not finish (a flight's log
+    without a summary.json of all its steps flown): only --resume may write into it, and
+    not even --force replaces it. A finished flight may be replaced with --force."""
+    if not any((path / name).exists() for name in (RUN_INFO, OBSERVATIONS_FILE, STEPS_FILE)):
+        return
+    try:
+        summary = json.loads((path / SUMMARY).read_text())
+        done = (summary["status"] == "completed"
+                and int(summary["steps_flown"]) == int(summary["steps"]))
+        why = f"status {summary['status']}, {summary['steps_flown']} of {summary['steps']} steps"
+    except FileNotFoundError:
+        done, why = False, "it stopped before writing summary.json"
+    except (OSError, ValueError, KeyError, TypeError):
+        done, why = False, "its summary.json is unreadable"
+    if not done:
+        raise ConfigError(f"{path} holds a flight that did not finish ({why}): continue it "
+                          f"with --resume {path}, or choose another --out")
+
+
 def _measured(folder: RunFolder) -> bool:
     """Whether the flight logged any reading (then its folder is kept, whatever failed)."""
     path = folder / OBSERVATIONS_FILE
@@ -233,7 +278,7 @@ def run(args, flags: dict[str, Any], signing_key: bytes | None = None) -> int:
             folder = RunFolder(Path(args.resume), created=False)  # locked: one writer
         else:
             folder = open_new_folder(args.out, "fly", FLY_FILES, force=args.force,
-                                     resume_hint=", resume it with --resume")
+                                     check=refuse_unfinished_flight)
             folder.note(*FLY_FILES)
         if plan.viz.path is not None:
             plan = replace(plan, viz=replace(plan.viz, path=folder.path / plan.viz.path.name))
@@ -256,8 +301,6 @@ def _fly(args, plan: FlightPlan, folder: RunFolder, process: RecorderProcess | N
     planner = build_planner(config, planner_rng)
     learner = make_learner(config, learning_stream(config.seed, 0, index))
     if plan.resume is None:
-        (out / OBSERVATIONS_FILE).unlink(missing_ok=True)  # a new flight starts a new log
-        (out / STEPS_FILE).unlink(missing_ok=True)
         write_run_info(out, {"config": config.to_dict(), "link": plan.link.kind,
                              "faults": [str(f) for f in plan.faults]})
     recorder = FlightRecorder(plan.viz, altitude=config.altitude, process=process)
@@ -282,6 +325,11 @@ def _fly(args, plan: FlightPlan, folder: RunFolder, process: RecorderProcess | N
                              guard=plan.guard, learner=learner)
         link.land()
     wall = time.perf_counter() - t0
+    if result.replay_mismatch:
+        print(f"bopomdp: warning: replaying the logged steps did not reproduce step "
+              f"{result.replay_mismatch}'s readings (another machine or version?): the "
+              f"belief is the logged one, the flight from there differs from an "
+              f"uninterrupted one", file=sys.stderr)
     grid = pictures.grid_predictions(result.belief, plan.terrain, config.grid)
     write_json(out / SUMMARY, flight_summary(result, plan, link, grid, wall))
     pictures.write_reconstruction_ply(out / RECONSTRUCTION, grid)

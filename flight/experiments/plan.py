@@ -77,13 +77,3 @@ def read_plan(folder: str | Path) -> RunPlan:
         raise ConfigError(f"cannot resume {folder}: unreadable {CONFIG_FILE}: {exc}") \
             from None
     return RunPlan.from_record(doc, str(path))
-
-
-def record_differences(a: Any, b: Any, prefix: str = "") -> list[str]:
-    """Dotted keys where two JSON documents differ, with both values."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b), key=str):
-            out += record_differences(a.get(k), b.get(k), f"{prefix}{k}.")
-        return out
-    return [] if a == b else [f"{prefix.rstrip('.')} ({a!r} recorded, {b!r} now)"]

@@ -20,7 +20,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from flight.config import ConfigError
+from flight.config import ConfigError, record_differences
 from flight.experiments.config import ExperimentConfig
 from flight.experiments.executors import (
     FAIL_ENV,
@@ -31,7 +31,7 @@ from flight.experiments.executors import (
     parse_fail_env,
 )
 from flight.experiments.outputs import sweep_rows, write_cell, write_sweep
-from flight.experiments.plan import CONFIG_FILE, RunPlan, read_plan, record_differences
+from flight.experiments.plan import CONFIG_FILE, RunPlan, read_plan
 from flight.experiments.results import (
     RESULTS_FILE,
     ResultsLog,

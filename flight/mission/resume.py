@@ -304,7 +304,8 @@ def write_run_info(run_dir: str | Path, info: dict[str, Any]) -> None:
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:
-    """run.json as a dict with keys config (dict), link (str), faults (list of str)."""
+    """run.json as a dict with keys config (dict), link (kinematic, twin or the MAVLink
+    address flown) and faults (list of str)."""
     path = Path(run_dir) / RUN_INFO
     if not path.is_file():
         raise ResumeError(f"cannot resume: no run.json in {run_dir}")
@@ -313,9 +314,24 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ResumeError(f"{path}: malformed run.json: {exc}") from None
     if (not isinstance(info, dict) or not isinstance(info.get("config"), dict)
-            or info.get("link") not in ("kinematic", "twin")
+            or not _is_link(info.get("link"))
             or not isinstance(info.get("faults", []), list)
             or not all(isinstance(f, str) for f in info.get("faults", []))):
-        raise ResumeError(f"{path}: run.json needs config (object), link (kinematic|twin) "
-                          f"and faults (list of strings)")
+        raise ResumeError(f"{path}: run.json needs config (object), link (kinematic, twin or "
+                          f"a MAVLink address) and faults (list of strings)")
     return info
+
+
+def _is_link(link: Any) -> bool:
+    """Whether `link` names a link `bopomdp fly --link` takes."""
+    if link in ("kinematic", "twin"):
+        return True
+    if not isinstance(link, str):
+        return False
+    from flight.links.mavlink.connection import parse_link_spec  # lazily: the mavlink extra
+
+    try:
+        parse_link_spec(link)
+    except ValueError:
+        return False
+    return True

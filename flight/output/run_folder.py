@@ -14,7 +14,7 @@ import fcntl
 import os
 import shutil
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from flight.config import ConfigError
@@ -141,15 +141,19 @@ def open_folder(path: str | Path | None, prefix: str) -> RunFolder:
 
 
 def open_new_folder(path: str | Path | None, prefix: str, own_files: Iterable[str] = (),
-                    force: bool = False, resume_hint: str = "") -> RunFolder:
+                    force: bool = False, check: Callable[[Path], None] | None = None) -> RunFolder:
     """A folder for a new run: `path` must be missing or empty, unless `force`, which
     removes the files a previous run of the same command left there (`own_files`) and
-    nothing else. ConfigError otherwise, naming the way out."""
+    nothing else. check: called with the folder when it is not empty, under the lock,
+    before anything is removed (ConfigError to refuse it, e.g. a run that can be resumed).
+    ConfigError otherwise, naming the way out."""
     folder = open_folder(path, prefix)  # locked: a folder another command writes is refused
     try:
         if not folder.created and any(p.name != LOCK_FILE for p in folder.path.iterdir()):
+            if check is not None:
+                check(folder.path)
             if not force:
-                raise ConfigError(f"{path} is not empty: choose another --out{resume_hint}, "
+                raise ConfigError(f"{path} is not empty: choose another --out, "
                                   f"or replace the run in it with --force")
             for name in own_files:  # a name or a glob pattern (flight-resume-*.rrd)
                 for target in folder.path.glob(name):
