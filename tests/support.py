@@ -17,6 +17,22 @@ from twin.sitl.server import stop_vehicle
 from twin.sitl.vehicle import SitlVehicle
 
 
+def stop_flights_after(monkeypatch, steps: int) -> None:
+    """Make `bopomdp fly --time-limit S` (any S) stop once `steps` steps are finished, as
+    its time limit would (hold, land, summary.json with status time_limit, exit 0), at that
+    step whatever the wall clock: a flight interrupted at a step boundary, then resumed."""
+    from flight.commands import fly
+    from flight.mission.guard import MissionGuard
+
+    class AfterSteps(MissionGuard):
+        def should_stop(self, step: int, elapsed_s: float) -> str | None:
+            if step > steps:
+                self.stop_reason = f"stopped after {steps} steps"
+            return self.stop_reason
+
+    monkeypatch.setattr(fly, "MissionGuard", AfterSteps)
+
+
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that nothing listens on now."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

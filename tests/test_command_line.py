@@ -19,7 +19,7 @@ from flight.output import run_folder
 from flight.output.progress import Progress
 from flight.output.recorder import viewer_executable
 from planner.planners import PLANNERS
-from tests.support import free_udp_port
+from tests.support import free_udp_port, stop_flights_after
 from twin.faults import FAULTS
 
 FLY = ["fly", "--link", "kinematic", "--terrain", "two_pits", "--planner", "random",
@@ -84,7 +84,7 @@ def test_fly_refuses_a_used_folder_unless_forced(tmp_path, capsys):
     assert (out / "flight.rrd").exists()
     assert main([*FLY, "--steps", "1", "--out", str(out), "--rerun", "off"]) == 2
     line = _one_error_line(capsys)
-    assert "is not empty" in line and "--force" in line and "--resume" in line
+    assert "is not empty" in line and "--force" in line
     assert (out / "summary.json").read_bytes() == first  # the finished run is untouched
     # --force replaces the previous flight's files, its recording included (no stale
     # flight.rrd beside a flight that did not record), and keeps anything else.
@@ -202,10 +202,12 @@ def test_fault_campaign_progress_and_folders_by_case(tmp_path, capsys):
         assert (out / name / "observations.csv").exists()
 
 
-def test_view_opens_both_recordings_of_a_resumed_flight(tmp_path, capsys):
+def test_view_opens_both_recordings_of_a_resumed_flight(tmp_path, capsys, monkeypatch):
     out = tmp_path / "run"
-    assert main([*FLY, "--steps", "2", "--out", str(out)]) == 0
-    assert main(["fly", "--resume", str(out), "--steps", "3", "--quiet"]) == 0
+    stop_flights_after(monkeypatch, 2)
+    assert main([*FLY, "--steps", "3", "--out", str(out), "--time-limit", "3600"]) == 0
+    monkeypatch.undo()
+    assert main(["fly", "--resume", str(out), "--quiet"]) == 0
     assert (out / "flight.rrd").exists() and (out / "flight-resume.rrd").exists()
     capsys.readouterr()
     assert main(["view", str(out), "--check"]) == 0
@@ -216,11 +218,14 @@ def test_view_opens_both_recordings_of_a_resumed_flight(tmp_path, capsys):
     assert "/world/belief: 1 rows, 1 steps" in second  # the resumed part: step 3
 
 
-def test_resuming_twice_keeps_every_part_of_the_recording(tmp_path, capsys):
+def test_resuming_twice_keeps_every_part_of_the_recording(tmp_path, capsys, monkeypatch):
     out = tmp_path / "run"
-    assert main([*FLY, "--steps", "1", "--out", str(out)]) == 0
-    for total in (2, 4):
-        assert main(["fly", "--resume", str(out), "--steps", str(total), "--quiet"]) == 0
+    stop_flights_after(monkeypatch, 1)
+    assert main([*FLY, "--steps", "4", "--out", str(out), "--time-limit", "3600"]) == 0
+    stop_flights_after(monkeypatch, 2)
+    assert main(["fly", "--resume", str(out), "--quiet", "--time-limit", "3600"]) == 0
+    monkeypatch.undo()
+    assert main(["fly", "--resume", str(out), "--quiet"]) == 0
     names = sorted(p.name for p in out.glob("*.rrd"))
     assert names == ["flight-resume-2.rrd", "flight-resume.rrd", "flight.rrd"]
     capsys.readouterr()

@@ -75,9 +75,10 @@ def test_a_resumed_flight_gets_back_the_belief_it_had(tmp_path):
     assert b.kernel == a.kernel and b.noise_var == a.noise_var
     assert b.prior_mean == a.prior_mean
     grid = mission_terrain(config).grid(20)
-    # One block factorisation against six incremental ones: rounding only.
-    np.testing.assert_allclose(b.posterior(grid).mean, a.posterior(grid).mean, atol=1e-9)
-    np.testing.assert_allclose(b.posterior(grid).var, a.posterior(grid).var, atol=1e-9)
+    # The replay adds the same blocks in the same order and refits on the same schedule
+    # (flight.mission.replay): the same factor, bit for bit.
+    np.testing.assert_array_equal(b.posterior(grid).mean, a.posterior(grid).mean)
+    np.testing.assert_array_equal(b.posterior(grid).var, a.posterior(grid).var)
 
 
 def test_learning_settings_are_checked_by_name():

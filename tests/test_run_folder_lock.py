@@ -62,7 +62,7 @@ def test_fly_resume_of_a_held_folder_is_refused_and_the_lock_dies_with_its_holde
     try:
         assert proc.stdout.readline().strip() == "locked"
         capsys.readouterr()
-        assert main(["fly", "--resume", str(folder), "--steps", "2", "--quiet"]) == 2
+        assert main(["fly", "--resume", str(folder), "--quiet"]) == 2
         assert f"pid {proc.pid}" in capsys.readouterr().err
         after = {p.name: p.read_bytes() for p in folder.iterdir() if p.name != LOCK_FILE}
         assert after == before  # the held run untouched
@@ -70,7 +70,7 @@ def test_fly_resume_of_a_held_folder_is_refused_and_the_lock_dies_with_its_holde
         proc.kill()
         proc.wait()
     # Killed, its lock is gone with it (the kernel drops a dead process's flock).
-    assert main(["fly", "--resume", str(folder), "--steps", "2", "--quiet"]) == 0
+    assert main(["fly", "--resume", str(folder), "--quiet"]) == 0
 
 
 def test_experiment_resume_of_a_held_folder_is_refused(tmp_path, capsys):
