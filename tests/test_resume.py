@@ -20,6 +20,7 @@ import pytest
 from flight.cli import main
 from flight.mission.resume import ResumeError, load_resume
 from flight.output.run_folder import LOCK_FILE
+from tests.support import sitl_process, stop_flights_after
 
 ROOT = Path(__file__).resolve().parents[1]
 # steps.csv's and summary.json's wall-clock columns and keys: they time this machine, not
@@ -222,3 +223,34 @@ def test_resume_errors(tmp_path):
     (tmp_path / "steps.csv").write_text("step,what\n")
     with pytest.raises(ResumeError, match="unexpected header"):
         load_resume(tmp_path)
+
+
+def test_a_mavlink_flight_resumes_from_its_own_run_json(tmp_path, capsys, monkeypatch):
+    """A real vehicle is not replayed: the resumed flight takes off again, flies to the last
+    logged pose and goes on; the belief and the counts are the log's. The vehicle is the
+    twin's MAVLink SITL (5x real time) the MAVLink tests fly."""
+    (tmp_path / "m.toml").write_text("iterations = 30\nstart = [0.0, 0.0, 0.0]\n")
+    out = tmp_path / "run"
+    with sitl_process("--speed", "5", "--start", "0,0") as port:
+        link = f"mavlink://127.0.0.1:{port}"
+        stop_flights_after(monkeypatch, 1)
+        assert main(["fly", "--link", link, "--steps", "3", "--config", str(tmp_path / "m.toml"),
+                     "--rerun", "off", "--quiet", "--out", str(out), "--link-timeout", "5",
+                     "--time-limit", "3600"]) == 0
+        monkeypatch.undo()
+        assert json.loads((out / "run.json").read_text())["link"] == link
+        first = (out / "observations.csv").read_text().splitlines()
+        assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet",
+                     "--link-timeout", "5", "--link", link]) == 0
+    capsys.readouterr()
+    final = (out / "observations.csv").read_text().splitlines()
+    assert final[:len(first)] == first and len(final) == 1 + 3 * 8  # append-only, 8 a step
+    with (out / "steps.csv").open() as fh:
+        assert [int(r["step"]) for r in csv.DictReader(fh)] == [0, 1, 2, 3]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["steps_flown"] == 3
+    with (out / "observations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert summary["observations"] == sum(r["accepted"] == "1" for r in rows)
+    assert summary["rejected"] == {r: sum(row["reason"] == r for row in rows)
+                                   for r in summary["rejected"]}
