@@ -173,6 +173,41 @@ def test_resume_refuses_changed_flags_and_foreign_folders(tmp_path, capsys):
                  "--workers", "1", "--retries", "0", "--quiet"]) == 0
 
 
+def _drop_path(records: list[dict]) -> list[dict]:
+    return [{k: v for k, v in records[0].items() if k != "path"}, *records[1:]]
+
+
+def _foreign_trial(records: list[dict]) -> list[dict]:
+    return [*records, {**records[0], "trial": 7}]
+
+
+def _other_steps(records: list[dict]) -> list[dict]:
+    rec = records[0]
+    return [{**rec, "path": rec["path"][:-1], "rewards": rec["rewards"][:-1],
+             "accumulated": rec["accumulated"][:-1],
+             "planning_time_s": rec["planning_time_s"][:-1]}, *records[1:]]
+
+
+@pytest.mark.parametrize("edit, message", [
+    (_drop_path, "line 1 is not a result record: no 'path' (and no 'error')"),
+    (_foreign_trial, "holds {planner} trial 7, which its config.json does not plan"),
+    (_other_steps, "holds {planner} trial 0 with 2 steps, its config.json plans 3"),
+], ids=["record-without-path", "trial-not-planned", "other-steps"])
+def test_resume_checks_the_results_log_against_config_json(tmp_path, capsys, edit, message):
+    out = tmp_path / "run"
+    assert main([*SMALL, "--trials", "1", "--out", str(out)]) == 0
+    log = out / RESULTS_FILE
+    records = _records(out)  # in the order the two workers finished them
+    log.write_text("".join(json.dumps(r) + "\n" for r in edit(records)))
+    before = log.read_bytes()
+    capsys.readouterr()
+    assert main(["experiment", "--resume", str(out), "--quiet"]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("bopomdp: error: "), lines
+    assert message.format(planner=records[0]["planner"]) in lines[0], lines[0]
+    assert log.read_bytes() == before  # the refused log untouched
+
+
 # --- sweeps ------------------------------------------------------------------------------------
 SWEEP = """\
 terrains = ["two_pits", "hills"]

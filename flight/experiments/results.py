@@ -38,6 +38,33 @@ def failure_record(job: Job, error: str) -> dict[str, Any]:
             "attempts": job.attempt, "error": error}
 
 
+def check_record(rec: Any) -> None:
+    """ValueError saying what is wrong unless `rec` is a line to_record or failure_record
+    writes: cell, planner, trial, and either an error or every field of a finished run."""
+    if not isinstance(rec, dict):
+        raise ValueError("not a JSON object")
+    for key, kind in (("cell", str), ("planner", str), ("trial", int)):
+        if not isinstance(rec.get(key), kind) or isinstance(rec.get(key), bool):
+            raise ValueError(f"{key!r} missing or not a {kind.__name__}")
+    if "error" in rec:
+        if not isinstance(rec["error"], str):
+            raise ValueError("'error' is not a text")
+        return
+    for key in ("path", "rewards", "accumulated", "metrics", "both_pits", "planning_time_s"):
+        if key not in rec:
+            raise ValueError(f"no {key!r} (and no 'error')")
+    try:
+        path = np.asarray(rec["path"], dtype=float)
+        steps = {len(np.asarray(rec[k], dtype=float).reshape(-1))
+                 for k in ("rewards", "accumulated", "planning_time_s")}
+        metrics = {k: float(v) for k, v in rec["metrics"].items()}
+    except (TypeError, ValueError, AttributeError):
+        raise ValueError("'path', 'rewards', 'accumulated', 'planning_time_s' or 'metrics' "
+                         "is not numbers") from None
+    if path.ndim != 2 or path.shape[1] != 3 or steps != {len(path) - 1} or not metrics:
+        raise ValueError(f"'path' {path.shape} and the per-step lists disagree")
+
+
 def from_record(rec: dict[str, Any]) -> TrialResult:
     """The TrialResult of a finished run's line (without its samples)."""
     return TrialResult(rec["planner"], rec["trial"], np.asarray(rec["path"], dtype=float),
@@ -50,8 +77,8 @@ def from_record(rec: dict[str, Any]) -> TrialResult:
 
 class ResultsLog:
     """The results log at `path`. Opening an existing one drops a last line cut short by a
-    crash. `finished` maps (cell, planner, trial) to its latest record (a success supersedes
-    a failure)."""
+    crash and checks every other (check_record: ConfigError naming the line). `finished`
+    maps (cell, planner, trial) to its latest record (a success supersedes a failure)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -63,12 +90,14 @@ class ResultsLog:
                 with self.path.open("r+b") as fh:
                     fh.truncate(cut)
                     os.fsync(fh.fileno())
-            for n, line in enumerate(data[:cut].decode().splitlines(), 1):
+            for n, line in enumerate(data[:cut].decode(errors="replace").splitlines(), 1):
                 try:
-                    self._keep(json.loads(line))
-                except (ValueError, KeyError, TypeError):
-                    raise ConfigError(f"{self.path}: line {n} is not a result record") \
+                    rec = json.loads(line)
+                    check_record(rec)
+                except ValueError as exc:
+                    raise ConfigError(f"{self.path}: line {n} is not a result record: {exc}") \
                         from None
+                self._keep(rec)
         self._log = AppendLog(self.path)
 
     def _keep(self, rec: dict[str, Any]) -> None:

@@ -121,7 +121,8 @@ def run_trials(config: ExperimentConfig, progress: bool = True,
 def prepare_run(plan: RunPlan, out: str | Path | None, resume: bool) -> RunFolder:
     """Check the plan's terrains, open the run folder (a new runs/experiment-TIME or
     runs/sweep-TIME when `out` is None), and check that it is new (or, on resume, that it
-    records this very plan). config.json is written by record_plan."""
+    records this very plan and its results log only runs of it). config.json is written
+    by record_plan."""
     for cell in plan.cells:  # fail fast, in the driver, on a bad terrain or altitude
         check_altitude(cell.config.mission, build_terrain(cell.config.mission))
     folder = open_folder(out, "sweep" if plan.sweep is not None else "experiment")
@@ -130,10 +131,29 @@ def prepare_run(plan: RunPlan, out: str | Path | None, resume: bool) -> RunFolde
         diffs = record_differences(read_plan(path).record(), plan.record())
         if diffs:
             raise ConfigError(f"cannot resume {path}: the flags change {'; '.join(diffs)}")
+        log = ResultsLog(path / RESULTS_FILE)  # its lines checked, a torn last one dropped
+        log.close()
+        check_results(plan, log, path)
     elif (path / CONFIG_FILE).exists() or (path / RESULTS_FILE).exists():
         raise ConfigError(f"{path} already holds a run: resume it with --resume {path}, or "
                           f"choose another --out")
     return folder
+
+
+def check_results(plan: RunPlan, log: ResultsLog, out: Path) -> None:
+    """ConfigError unless every record of the results log is a run config.json plans, with
+    the steps it plans (a results log copied from another run, or a config.json edited)."""
+    steps = {c.name: c.config.mission.steps for c in plan.cells}
+    planned = {j.key for j in plan.jobs()}
+    for key, rec in log.finished.items():
+        what = f"{key[0] + ' ' if key[0] else ''}{key[1]} trial {key[2]}"
+        if key not in planned:
+            raise ConfigError(f"cannot resume {out}: {RESULTS_FILE} holds {what}, which its "
+                              f"{CONFIG_FILE} does not plan (a results log of another run?)")
+        if "error" not in rec and len(rec["path"]) != steps[key[0]] + 1:
+            raise ConfigError(f"cannot resume {out}: {RESULTS_FILE} holds {what} with "
+                              f"{len(rec['path']) - 1} steps, its {CONFIG_FILE} plans "
+                              f"{steps[key[0]]} (a results log of another run?)")
 
 
 def record_plan(plan: RunPlan, out: Path) -> None:
