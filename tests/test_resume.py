@@ -27,8 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 # the flight, so no two runs share them.
 WALL_COLUMNS = ("planning_time_s", "fit_time_s")
 WALL_KEYS = (*WALL_COLUMNS, "wall_time_s", "real_time_factor")
+# BO-POMDP with a 2-step look-ahead (its tree draws from the planner's Generator): ~0.3 s a
+# step on a loaded machine, so a SIGKILL lands mid-flight.
 KINEMATIC = ["fly", "--link", "kinematic", "--rerun", "off", "--quiet", "--seed", "3",
-             "--steps", "12"]
+             "--steps", "12", "--depth", "2"]
 # The twin with readings lost from sim second 4 for 3 s (steps 2-5 of ~1.3 s each): the
 # defence rejects them, so the counts have something to count.
 TWIN = ["fly", "--link", "twin", "--rerun", "off", "--quiet", "--seed", "4", "--steps", "8",
@@ -123,9 +125,10 @@ def _cut(src: Path, dst: Path, steps: int | None, readings_of: int) -> None:
     (dst / "observations.csv").write_bytes(b"".join(lines[:1] + kept))
 
 
-@pytest.mark.parametrize("steps, readings_of", [(None, 0), (0, 1), (6, 7), (12, 12)],
-                         ids=["before-the-start-row", "step-1-cut-short", "step-7-cut-short",
-                              "finished"])
+@pytest.mark.parametrize("steps, readings_of", [("no-logs", 0), (None, 0), (0, 1), (6, 7),
+                                                (12, 12)],
+                         ids=["run-json-only", "before-the-start-row", "step-1-cut-short",
+                              "step-7-cut-short", "finished"])
 def test_every_kill_point_resumes_to_the_uninterrupted_files(tmp_path, capsys,
                                                              kinematic_reference, steps,
                                                              readings_of):
@@ -133,7 +136,13 @@ def test_every_kill_point_resumes_to_the_uninterrupted_files(tmp_path, capsys,
     step's readings were logged but before its steps.csv row (its rows are dropped and the
     step flown again); and a finished folder, whose resume changes nothing."""
     out = tmp_path / "run"
-    _cut(kinematic_reference, out, steps, readings_of)
+    if steps == "no-logs":  # killed before it opened its logs: run.json alone
+        _cut(kinematic_reference, out, None, 0)
+        (out / "steps.csv").unlink()
+        (out / "observations.csv").unlink()
+        steps = None
+    else:
+        _cut(kinematic_reference, out, steps, readings_of)
     assert load_resume(out).step == (steps or 0)
     assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
     capsys.readouterr()
@@ -186,6 +195,42 @@ def test_a_resume_that_changes_the_flight_is_refused_naming_the_keys(tmp_path, c
                                                    f"flags change "), lines
     assert named in lines[0]
     assert _files(out) == before  # nothing touched
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--out", "{other}"], "differs from --resume"),
+    (["--force"], "--force does not go with --resume"),
+])
+def test_resume_refuses_another_folder_and_force(tmp_path, capsys, kinematic_reference, flags,
+                                                 message):
+    out = tmp_path / "run"
+    _cut(kinematic_reference, out, 4, 4)
+    argv = [f.format(other=tmp_path / "other") for f in flags]
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet", *argv]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and message in lines[0], lines
+    assert not (tmp_path / "other").exists()
+
+
+def test_a_log_the_replay_does_not_reproduce_is_one_warning_and_the_log_wins(
+        tmp_path, capsys, kinematic_reference):
+    out = tmp_path / "run"
+    _cut(kinematic_reference, out, 4, 4)
+    # Step 2's first reading 1 mm higher than what the robot measures (another machine's
+    # rounding would do the same): the replay reproduces every other number.
+    lines = (out / "observations.csv").read_bytes().splitlines(keepends=True)
+    row = next(i for i, ln in enumerate(lines) if ln.startswith(b"2,"))
+    fields = lines[row].split(b",")
+    fields[4] = repr(float(fields[4]) + 1e-3).encode()
+    lines[row] = b",".join(fields)
+    (out / "observations.csv").write_bytes(b"".join(lines))
+    logged = (out / "observations.csv").read_bytes()
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("bopomdp: warning: ") and "step 2" in err[0]
+    assert (out / "observations.csv").read_bytes().startswith(logged)  # the log kept
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps_flown"] == 12 and summary["status"] == "completed"
 
 
 def test_flags_equal_to_the_recorded_ones_are_accepted(tmp_path, capsys, kinematic_reference):

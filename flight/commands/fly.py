@@ -177,6 +177,12 @@ def resumed_config(args, info: dict[str, Any], flags: dict[str, Any],
     key, --link or --fault that differs from it is a ConfigError naming every differing
     key: a resumed flight is the recorded one (equal values are accepted). Options of this
     command only (--time-limit, --link-timeout, --rerun, ...) may change."""
+    if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
+        raise ConfigError(f"--out {args.out} differs from --resume {args.resume}: a resumed "
+                          f"flight goes on in its own folder")
+    if args.force:
+        raise ConfigError("--force does not go with --resume: a resumed flight replaces "
+                          "nothing")
     source = f"{args.resume}/{RUN_INFO}"
     recorded = MissionConfig.from_dict(info["config"], source=source)
     given = load_toml(args.config) if args.config is not None else {}
