@@ -94,6 +94,13 @@ def test_fly_refuses_a_used_folder_unless_forced(tmp_path, capsys):
     assert summary["steps_flown"] == 1
     assert not (out / "flight.rrd").exists()
     assert (out / "notes.txt").read_text() == "mine"
+    # A folder without a flight (another command's run, say) is not --force's to fly into.
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.json").write_text("{}")
+    assert main([*FLY, "--steps", "1", "--out", str(other), "--rerun", "off", "--force"]) == 2
+    assert "holds no flight for --force to replace" in _one_error_line(capsys)
+    assert sorted(p.name for p in other.iterdir()) == ["config.json"]
 
 
 def test_default_folders_never_collide(tmp_path, monkeypatch):

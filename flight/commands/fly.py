@@ -241,11 +241,15 @@ def belief_summary(belief) -> dict[str, Any]:
             "prior_slope": [float(v) for v in belief.prior_slope]}
 
 
-def refuse_unfinished_flight(path: Path) -> None:
-    """ConfigError if the folder `path` holds a flight that did not finish (a flight's log
-    without a summary.json of all its steps flown): only --resume may write into it, and
-    not even --force replaces it. A finished flight may be replaced with --force."""
+def check_replaceable(path: Path, force: bool) -> None:
+    """ConfigError unless a new flight may go into the non-empty folder `path`: a flight
+    that did not finish there (a flight's log without a summary.json of all its steps) is
+    written only by --resume, never replaced, not even with --force; --force replaces a
+    finished flight only (keeping any other file), never another command's run."""
     if not any((path / name).exists() for name in (RUN_INFO, OBSERVATIONS_FILE, STEPS_FILE)):
+        if force:
+            raise ConfigError(f"{path} holds no flight for --force to replace (it replaces "
+                              f"only a finished flight): choose another --out")
         return
     try:
         summary = json.loads((path / SUMMARY).read_text())
@@ -284,7 +288,7 @@ def run(args, flags: dict[str, Any], signing_key: bytes | None = None) -> int:
             folder = RunFolder(Path(args.resume), created=False)  # locked: one writer
         else:
             folder = open_new_folder(args.out, "fly", FLY_FILES, force=args.force,
-                                     check=refuse_unfinished_flight)
+                                     check=lambda path: check_replaceable(path, args.force))
             folder.note(*FLY_FILES)
         if plan.viz.path is not None:
             plan = replace(plan, viz=replace(plan.viz, path=folder.path / plan.viz.path.name))

@@ -200,7 +200,8 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
     times: list[float] = []
     fit_times: list[float] = []
     # A real vehicle goes on from its last logged pose; a replayable one starts again.
-    fly_from = resume.pose if resume is not None and resume.pose and not again else start
+    fly_from = (resume.pose if resume is not None and resume.pose is not None and not again
+                else start)
     first, total, mismatch = 1, 0.0, 0
     steps_log = StepLog(Path(out_dir) / STEPS_FILE) if out_dir is not None else None
     status, last_range, reason = "completed", math.nan, ""
