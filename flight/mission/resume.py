@@ -217,8 +217,9 @@ def read_steps(path: Path) -> list[dict[str, Any]]:
         rec["decision"] = _int(rec["decision"], "decision", where)
         for key in (*STEP_COLUMNS[2:11], "fit_time_s"):
             rec[key] = _float(rec[key], key, where)
+        chosen = ("action_end_x", "action_end_y", "action_end_heading", "accumulated")
         for key in ("end_x", "end_y", "end_heading", "reward", "planning_time_s",
-                    "fit_time_s"):
+                    "fit_time_s", *(chosen if rec["step"] else ())):
             if not math.isfinite(rec[key]):
                 raise ResumeError(f"{where}: {key} is not finite")
         for key in ("rng_state", "belief_state"):
