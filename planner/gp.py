@@ -58,6 +58,41 @@ class Posterior:
         return np.sqrt(self.var)
 
 
+@dataclass(frozen=True)
+class Factor:
+    """What the tree search projects its sample points on (planner/lookahead.py): a belief
+    whose posterior at any P, Q is
+      mean(P) = m(P) + k(P, Z) alpha,   cov(P, Q) = k(P, Q) - (W k(Z, P))^T (W k(Z, Q)).
+    For the exact GP, Z are the observations, W = L^-1 and alpha = (K + s2 I)^-1 (y - m);
+    a sparse belief gives its inducing points and their factor (planner/sparse.py).
+
+    basis: Z, metres, (p, 2). W: (q, p). alpha: (p,).
+    """
+
+    basis: np.ndarray
+    W: np.ndarray
+    alpha: np.ndarray
+
+
+def jittered_cholesky(S: np.ndarray, scale: float, jitter_max: float,
+                      what: str = "") -> np.ndarray:
+    """Lower Cholesky factor of S, adding diagonal jitter from 1e-12 up to jitter_max times
+    `scale` (the kernel variance) when it fails; GPNumericalError beyond that."""
+    try:
+        return np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        pass
+    jitter = 1e-12 * scale
+    while jitter <= jitter_max * scale * (1 + 1e-9):
+        try:
+            return np.linalg.cholesky(S + jitter * np.eye(len(S)))
+        except np.linalg.LinAlgError:
+            jitter *= 10.0
+    raise GPNumericalError(
+        f"covariance not positive definite even with jitter {jitter_max:g} x variance"
+        f"{what}; raise noise_var or remove duplicate inputs")
+
+
 def check_finite(name: str, a: np.ndarray) -> None:
     """ValueError naming the first NaN or infinite entry of `a`."""
     bad = ~np.isfinite(a)
@@ -151,23 +186,14 @@ class GaussianProcess:
             self._alpha = self.W.T @ self.beta
         return self._alpha
 
+    def factor(self) -> Factor:
+        """The observations, W = L^-1 and alpha: the exact posterior as a `Factor`."""
+        return Factor(self.X, self.W, self.alpha)
+
     # --- updates ------------------------------------------------------------------------
     def cholesky(self, S: np.ndarray) -> np.ndarray:
         """Lower Cholesky factor of S with growing jitter, or GPNumericalError."""
-        try:
-            return np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            pass
-        scale = self.kernel.variance
-        jitter = 1e-12 * scale
-        while jitter <= self.jitter_max * scale * (1 + 1e-9):
-            try:
-                return np.linalg.cholesky(S + jitter * np.eye(len(S)))
-            except np.linalg.LinAlgError:
-                jitter *= 10.0
-        raise GPNumericalError(
-            f"covariance not positive definite even with jitter {self.jitter_max:g} x variance"
-            f" (n = {self._n}); raise noise_var or remove duplicate inputs")
+        return jittered_cholesky(S, self.kernel.variance, self.jitter_max, f" (n = {self._n})")
 
     def add(self, X: np.ndarray, y: np.ndarray) -> None:
         """Condition on observations y (m,) at X (m, 2) by a block Cholesky update."""

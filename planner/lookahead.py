@@ -9,7 +9,9 @@ flies that trajectory), after which the root posterior covariance between any tw
   S(P, Q) = k(P, Q) - V_P^T V_Q                      (R&W Eq. 2.24, O(n m^2)),
 and conditioning on a path F of f fantasy points is a small f x f problem:
   var(P | F)  = diag S(P, P) - |A|^2,  A = W_F S(F, P),  W_F = chol(S(F, F) + s2 I)^-1.
-W_F grows by the same block rule as the GP's own factor (see planner/gp.py).
+W_F grows by the same block rule as the GP's own factor (see planner/gp.py). X and W are
+the belief's `Factor`: the observations and L^-1 for the exact GP (or its local posterior,
+planner/local.py), the inducing points and their factor for a sparse map.
 
 Fantasy observations equal to the posterior mean leave the mean and its gradient unchanged
 and shrink only the variance. Sampled fantasies y_P ~ N(mean(P|F), S(P,P|F) + s2 I) are
@@ -87,9 +89,10 @@ class Lookahead:
         self.noise_var = gp.noise_var
         self._sampled = fantasy == "sample"
         self._need_G = self._sampled and kind == "bopomdp"
-        self._X = gp.X.copy()
-        self._W = gp.W
-        self._alpha = gp.alpha
+        factor = gp.factor()  # the belief's basis Z: observations, or inducing points
+        self._X = np.array(factor.basis)
+        self._W = factor.W
+        self._alpha = factor.alpha
         self._blocks: dict[object, Block] = {}
         self._cross: dict[tuple[int, int], np.ndarray] = {}
         self._cross_grad: dict[tuple[int, int], np.ndarray] = {}

@@ -17,6 +17,7 @@ import numpy as np
 
 from planner.actions import Action, ActionSet, Pose
 from planner.gp import GaussianProcess
+from planner.local import local_belief
 from planner.lookahead import FANTASIES, Lookahead
 from planner.mcts import CHOICES, MCTS, exhaustive_values
 from planner.reward import REWARD_UNITS, SIGMA_READINGS
@@ -33,6 +34,9 @@ class PlannerConfig:
     discount: gamma per action. kappa_mc: UCT exploration weight (planner/mcts.py).
     choose: how MCTS picks its answer: "reward", "mean" or "visits".
     units: the rewards' units, "paper" or "kernel" (planner/reward.py).
+    local_tol: plan on the exact local posterior (planner/local.py: only the observations
+        within the tree's reach plus the kernel's screening radius at this tolerance), or
+        None to plan on the whole belief.
     """
 
     kappa: float = 5.0
@@ -44,6 +48,7 @@ class PlannerConfig:
     kappa_mc: float = 1 / np.sqrt(2)
     choose: str = "reward"
     units: str = "paper"
+    local_tol: float | None = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.kappa) and self.kappa >= 0):
@@ -57,6 +62,8 @@ class PlannerConfig:
         if self.units not in REWARD_UNITS:
             raise ValueError(f"units must be one of {', '.join(REWARD_UNITS)}, got "
                              f"{self.units!r}")
+        if self.local_tol is not None and not 0 < self.local_tol < 1:
+            raise ValueError(f"local_tol must be in (0, 1) or None, got {self.local_tol}")
         MCTS(self.depth, self.iterations, self.kappa_mc, self.discount, self.choose)  # validates
 
     def to_dict(self) -> dict:
@@ -98,6 +105,14 @@ class _Base:
     def _choose(self, belief, pose, actions) -> tuple[list[Action], list[float], int]:
         raise NotImplementedError
 
+    def _root(self, belief, pose: Pose, actions: ActionSet, depth: int):
+        """The belief the step plans on: with local_tol, the exact local posterior of the
+        observations that can matter within `depth` actions of the pose."""
+        tol = self.config.local_tol
+        if tol is None or not isinstance(belief, GaussianProcess):
+            return belief
+        return local_belief(belief, pose.xy, depth * actions.length, tol)
+
 
 class RandomPlanner(_Base):
     name = "random"
@@ -114,8 +129,8 @@ class MyopicPlanner(_Base):
     kind = "bopomdp"
 
     def _choose(self, belief, pose, actions):
-        look = Lookahead(belief, self.config.kappa, self.kind, self.config.sigma, "mean",
-                         self.config.units)
+        look = Lookahead(self._root(belief, pose, actions, 1), self.config.kappa, self.kind,
+                         self.config.sigma, "mean", self.config.units)
         offered = actions.actions(pose)
         blocks = look.blocks([(a.index,) for a in offered], [a.points for a in offered])
         values = [look.step(look.root, b, extend=False)[0] for b in blocks]
@@ -137,7 +152,8 @@ class TreePlanner(_Base):
 
     def _choose(self, belief, pose, actions):
         c = self.config
-        look = Lookahead(belief, c.kappa, self.kind, c.sigma, c.fantasy, c.units)
+        look = Lookahead(self._root(belief, pose, actions, c.depth), c.kappa, self.kind,
+                         c.sigma, c.fantasy, c.units)
         search = MCTS(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
         result = search.search(look, pose, actions, self.rng)
         children = list(result.children)
@@ -160,7 +176,8 @@ class ExhaustivePlanner(_Base):
 
     def _choose(self, belief, pose, actions):
         c = self.config
-        look = Lookahead(belief, c.kappa, "bopomdp", c.sigma, c.fantasy, c.units)
+        look = Lookahead(self._root(belief, pose, actions, c.depth), c.kappa, "bopomdp",
+                         c.sigma, c.fantasy, c.units)
         pairs = exhaustive_values(look, pose, actions, c.depth, c.discount, self.rng)
         values = [v for _, v in pairs]
         return [a for a, _ in pairs], values, int(np.argmax(values))
