@@ -27,7 +27,7 @@ from flight.experiments.config import (
 )
 from flight.experiments.executors import EXECUTORS
 from flight.links.protocol import LinkError
-from flight.mission.config import HYPER_MODES, LEARNING_FLAGS
+from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
 from flight.mission.config import MissionConfig as M
 from flight.output.recorder import MODES
 from flight.output.run_folder import release_all
@@ -113,6 +113,10 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help=f"the reward's units: kernel (slopes and sigma in the belief "
                         f"kernel's units, the paper's sum under its fixed kernel) or paper "
                         f"(metres as they are) (default {M.reward_units})")
+    p.add_argument("--belief", choices=BELIEFS, default=None,
+                   help=f"the terrain belief: exact (the dense GP), local (planned on its "
+                        f"exact local posterior) or sparse (an inducing-point map bounded in "
+                        f"memory) (default {M.belief})")
     p.add_argument("--refit-every", type=int, default=None, metavar="N",
                    help=f"refit a learned belief every N steps (default {M.refit_every})")
     p.add_argument("--config", default=None, metavar="TOML",

@@ -51,6 +51,10 @@ class Kernel:
     def _g(self, r: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def correlation(self, r: np.ndarray) -> np.ndarray:
+        """phi(r) = k / variance at the scaled distance r (no unit)."""
+        return self._phi(np.asarray(r, dtype=float))
+
     @property
     def name(self) -> str:
         return type(self).__name__

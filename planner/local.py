@@ -50,7 +50,7 @@ def screening_radius(kernel: Kernel, tol: float = LOCAL_TOL) -> float:
     (0 < tol < 1), along the longest length scale."""
     if not 0 < tol < 1:
         raise ValueError(f"the screening tolerance must be in (0, 1), got {tol}")
-    phi = lambda r: float(kernel._phi(np.array(r))) - tol  # noqa: E731
+    phi = lambda r: float(kernel.correlation(r)) - tol  # noqa: E731
     hi = 1.0
     while phi(hi) > 0:
         hi *= 2.0
@@ -67,10 +67,12 @@ def local_indices(X: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarra
 def local_belief(gp: GaussianProcess, centre: np.ndarray, reach: float,
                  tol: float = LOCAL_TOL) -> GaussianProcess:
     """The exact GP on the observations within reach + screening_radius(kernel, tol) of
-    centre (2,), metres: the belief for queries within `reach` of centre. `gp` itself when
-    every observation is local (no copy, no refactorisation)."""
+    centre (2,), metres: the belief for queries within `reach` of centre. `gp` itself, the
+    full posterior, when at least half its observations are local: a new factor of m
+    readings then costs more (m^3 / 3 + the projections on it) than projecting on the
+    existing one, whose answer is exact."""
     idx = local_indices(gp.X, centre, reach + screening_radius(gp.kernel, tol))
-    if len(idx) == gp.n:
+    if 2 * len(idx) >= gp.n:
         return gp
     local = GaussianProcess(gp.kernel, gp.noise_var, gp.prior_mean, gp.jitter_max,
                             capacity=max(len(idx), 8), prior_slope=tuple(gp.prior_slope))

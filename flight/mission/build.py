@@ -11,7 +11,9 @@ from planner.actions import TURN_BACK_SWING, ActionSet
 from planner.gp import GaussianProcess
 from planner.hyper import HyperLearner, HyperPriors, LearningConfig, LogNormalPrior
 from planner.kernels import make_kernel
+from planner.local import LOCAL_TOL
 from planner.planners import PlannerConfig, make_planner
+from planner.sparse import SparseGP
 from twin.models.terrain_gen import Terrain, make_terrain
 
 # The learned belief's prior widths: the standard deviation of each parameter's log. The
@@ -28,9 +30,14 @@ class MissionError(ValueError):
     """A mission that cannot start, e.g. an altitude at or below the terrain."""
 
 
-def make_belief(config: MissionConfig) -> GaussianProcess:
-    """An empty GP belief over the terrain height (prior mean config.prior_mean, m)."""
+def make_belief(config: MissionConfig,
+                bounds: tuple[float, float, float, float]) -> GaussianProcess | SparseGP:
+    """An empty belief over the terrain height (prior mean config.prior_mean, m): the exact
+    GP, or with belief "sparse" a VFE map on an inducing grid over bounds (x0, x1, y0, y1),
+    metres (benchmarks/bench_belief.py: its map is the exact GP's to 0.02 %)."""
     kernel = make_kernel(config.kernel, config.kernel_variance, config.lengthscale)
+    if config.belief == "sparse":
+        return SparseGP(kernel, bounds, config.gp_noise_var, config.prior_mean)
     return GaussianProcess(kernel, noise_var=config.gp_noise_var, prior_mean=config.prior_mean)
 
 
@@ -79,7 +86,8 @@ def planner_config(config: MissionConfig) -> PlannerConfig:
     """The planner's share of the mission config."""
     return PlannerConfig(kappa=float(config.kappa), depth=int(config.depth),
                          iterations=int(config.iterations), sigma=config.sigma,
-                         units=config.reward_units)
+                         units=config.reward_units,
+                         local_tol=LOCAL_TOL if config.belief == "local" else None)
 
 
 def build_planner(config: MissionConfig, rng: np.random.Generator):

@@ -45,11 +45,13 @@ TERRAIN_SIZE = optional(vector(2, number(0, strict=True), "two positive lengths 
 START = optional(vector(3, number(), "(x, y, heading)"))
 BOUNDS = vector(2, number(0, strict=True), "two positive numbers (low, high)")
 HYPER_MODES = ("fixed", "learned")
+BELIEFS = ("exact", "local", "sparse")
 
 
 MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
-LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units")
+LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
+                  "belief")
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,10 @@ class MissionConfig:
     reward_units: "paper" (metres and slopes as they are) or "kernel" (slopes and sigma in
         the belief kernel's own units: the paper's sum under its fixed unit kernel, and a
         kappa whose balance does not move with the learned kernel's scale); planner/reward.py.
+    belief: the terrain belief (flight.mission.build.make_belief): "exact" (the dense GP,
+        planner/gp.py), "local" (the exact GP, planned on through its exact local posterior,
+        planner/local.py) or "sparse" (an inducing-point map bounded in memory, planned on
+        with exact fantasies, planner/sparse.py).
     kernel: GP kernel name in planner.kernels.KERNELS.
     kernel_variance: kernel signal variance, m^2 (> 0).
     lengthscale: kernel length-scale, metres (> 0).
@@ -109,6 +115,7 @@ class MissionConfig:
     iterations: int = setting(300, integer(1))
     sigma: str = setting("std", one_of(SIGMA_READINGS))
     reward_units: str = setting("paper", one_of(REWARD_UNITS))
+    belief: str = setting("exact", one_of(BELIEFS))
     kernel: str = setting("rbf", one_of(lambda: KERNELS, "kernel"))
     kernel_variance: float = setting(1.0, number(0, strict=True))
     lengthscale: float = setting(1.0, number(0, strict=True))

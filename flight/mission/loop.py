@@ -183,7 +183,7 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
         start = Pose(*config.start)
     else:
         start = draw_start_pose(terrain, config.margin, rng)
-    belief = make_belief(config)
+    belief = make_belief(config, terrain.bounds)
     log = (ObservationLog(Path(out_dir) / OBSERVATIONS_FILE, screened=defence is not None)
            if out_dir is not None else None)
     path = [(start.x, start.y, start.heading)]

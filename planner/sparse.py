@@ -1,0 +1,291 @@
+"""A map bounded in memory: a sparse GP on a fixed grid of inducing points over the area.
+
+With inducing values u = f(Z) on M points Z, the data enter only through M x M sufficient
+statistics, so memory is O(M^2 + n) (the readings are kept, three floats each, to refit)
+and adding m readings costs O(m M^2) at any n. With Kuu = Lu Lu^T, Phi = Lu^-1 K(Z, X)
+(M, n) and a diagonal Lambda:
+  VFE  (Titsias 2009; the DTC predictive)  Lambda_i = s2
+  FITC (Snelson & Ghahramani 2006)         Lambda_i = s2 + k(x_i, x_i) - |Phi_i|^2
+  B = I + Phi Lambda^-1 Phi^T,   c = Phi Lambda^-1 (y - m(X))
+  mean(x) = m(x) + a^T B^-1 c,   var(x) = k(x, x) - a^T (I - B^-1) a,   a = Lu^-1 k(Z, x)
+(Quinonero-Candela & Rasmussen 2005, Eqs. 20-21 and 24, in the whitened form of GPflow's
+SGPR). Both statistics are sums over readings, Lambda_i depending on reading i alone, so
+`add` accumulates them; Phi Lambda^-1 [y, 1, x, y] and [y, H]^T Lambda^-1 [y, H] are kept
+too, so the prior mean changes (and its GLS estimate) cost O(M^2), as in planner/gp.py.
+
+The tree search (planner/lookahead.py) sees this belief as a `Factor`: basis Z,
+alpha = Lu^-T B^-1 c, and W = R^T Lu^-1 with R R^T = I - B^-1, so the root covariance is
+k(P, Q) - (W k(Z, P))^T (W k(Z, Q)) exactly, and fantasies on top of it stay exact Gaussian
+conditioning, as on the exact GP.
+
+The grid spacing is `spacing` length scales (the shortest one), widened if the area would
+need more than `max_inducing` points. Half a length scale suits the RBF kernel (the
+default), whose spectrum decays fast: the map is the exact GP's to 0.02 % in RMSE and MNLL
+(benchmarks/bench_belief.py); a rougher Matern kernel leaves ~10 % of the variance at a
+quarter length scale (tests/test_sparse.py) and wants a finer grid. VFE and FITC make the
+same map there; VFE is the mission's (flight/mission/build.py), a bound on the exact marginal
+likelihood that does not, as FITC can, read data as input-dependent noise (Bauer et al.
+2016). A new kernel (a refit) lays a new grid and sums the statistics again over every
+reading: O(n M^2), the one cost here that grows with n.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import scipy.linalg
+import scipy.linalg.blas
+import scipy.linalg.lapack
+
+from planner.gp import Factor, GPNumericalError, Posterior, check_finite, jittered_cholesky
+from planner.kernels import Kernel
+
+SPARSE_METHODS = ("vfe", "fitc")
+# Diagonal jitter on Kuu relative to the kernel variance: a grid at half a length scale
+# makes the RBF's Kuu numerically singular; 1e-6 adds at most 1e-6 k(0) to Q's error.
+KUU_JITTER = 1e-6
+_CHUNK = 4096  # readings per block of the sums, so K(Z, X) stays M x 4096
+
+
+def inducing_grid(bounds: tuple[float, float, float, float], lengthscale: float,
+                  spacing: float, max_inducing: int) -> np.ndarray:
+    """A regular grid over bounds (x0, x1, y0, y1), metres, at `spacing` length scales (or
+    wider, to stay within max_inducing points), edges included: (M, 2)."""
+    x0, x1, y0, y1 = bounds
+    h = spacing * lengthscale
+    while True:
+        nx, ny = math.ceil((x1 - x0) / h) + 1, math.ceil((y1 - y0) / h) + 1
+        if nx * ny <= max_inducing:
+            break
+        h *= 1.05
+    gx, gy = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny))
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+class SparseGP:
+    """A sparse GP belief (VFE or FITC) over 2-D inputs with the exact GP's interface
+    (posterior, add, fantasy, factor, the prior mean and refits; planner/gp.py).
+
+    kernel, noise_var, prior_mean, prior_slope, jitter_max: as GaussianProcess.
+    bounds: (x0, x1, y0, y1), metres: the area the inducing grid covers.
+    method: "vfe" or "fitc". spacing: grid spacing in length scales (> 0).
+    max_inducing: the most inducing points (the memory bound: ~3 M^2 doubles).
+    """
+
+    def __init__(self, kernel: Kernel, bounds: tuple[float, float, float, float],
+                 noise_var: float = 1e-4, prior_mean: float = 0.0, method: str = "vfe",
+                 spacing: float = 0.5, max_inducing: int = 1600, jitter_max: float = 1e-4,
+                 prior_slope: tuple[float, float] = (0.0, 0.0)) -> None:
+        if method not in SPARSE_METHODS:
+            raise ValueError(f"sparse method must be one of {', '.join(SPARSE_METHODS)}, "
+                             f"got {method!r}")
+        if not (np.isfinite(noise_var) and noise_var > 0):
+            raise ValueError(f"a sparse GP needs noise_var > 0, got {noise_var}")
+        x0, x1, y0, y1 = (float(v) for v in bounds)
+        if not (x1 > x0 and y1 > y0):
+            raise ValueError(f"bounds must be (x0, x1, y0, y1) with x1 > x0, y1 > y0, got "
+                             f"{bounds}")
+        if not spacing > 0 or int(max_inducing) < 4:
+            raise ValueError("spacing must be > 0 and max_inducing >= 4")
+        self.bounds = (x0, x1, y0, y1)
+        self.method, self.spacing, self.max_inducing = method, float(spacing), int(max_inducing)
+        self.jitter_max = float(jitter_max)
+        self.prior_mean = float(prior_mean)
+        self.prior_slope = np.array(prior_slope, dtype=float)
+        self._Xs, self._ys = np.zeros((256, 2)), np.zeros(256)
+        self._n = 0
+        self.epoch = 0
+        self._set_kernel(kernel, float(noise_var))
+
+    # --- statistics ---------------------------------------------------------------------
+    def _set_kernel(self, kernel: Kernel, noise_var: float) -> None:
+        self.kernel, self.noise_var = kernel, noise_var
+        ls = float(np.min(np.atleast_1d(kernel.lengthscale)))
+        self.Z = inducing_grid(self.bounds, ls, self.spacing, self.max_inducing)
+        M = len(self.Z)
+        Kuu = kernel(self.Z) + KUU_JITTER * kernel.variance * np.eye(M)
+        Lu = jittered_cholesky(Kuu, kernel.variance, self.jitter_max, f" (Kuu, M = {M})")
+        self._Lu_inv = scipy.linalg.solve_triangular(Lu, np.eye(M), lower=True)
+        self._G = np.zeros((M, M))  # Phi Lambda^-1 Phi^T
+        self._P = np.zeros((M, 4))  # Phi Lambda^-1 [y, 1, x, y]
+        self._T = np.zeros((4, 4))  # [y, H]^T Lambda^-1 [y, H]
+        self._derived = None
+        for i in range(0, self._n, _CHUNK):
+            self._accumulate(self._Xs[i:i + _CHUNK][: self._n - i],
+                             self._ys[i:i + _CHUNK][: self._n - i])
+
+    def _accumulate(self, X: np.ndarray, y: np.ndarray) -> None:
+        Phi = self._Lu_inv @ self.kernel(self.Z, X)  # (M, m)
+        lam = np.full(len(y), self.noise_var)
+        if self.method == "fitc":
+            lam = lam + np.maximum(self.kernel.diag(X) - np.einsum("ij,ij->j", Phi, Phi), 0.0)
+        D = np.column_stack([y, np.ones(len(y)), X])  # [y, H]
+        Dw = D / lam[:, None]
+        self._G += (Phi / lam) @ Phi.T
+        self._P += Phi @ Dw
+        self._T += D.T @ Dw
+        self._derived = None
+
+    def _solve(self) -> tuple[np.ndarray, np.ndarray]:
+        """(B^-1, W), computed once per change of the data or kernel: O(M^3), by LAPACK's
+        potrf/potri (B^-1 from its factor, a third of two triangular solves' work) and
+        BLAS's trmm for the triangular product R^T Lu^-1."""
+        if self._derived is None:
+            M = len(self.Z)
+            LB, info = scipy.linalg.lapack.dpotrf(np.eye(M) + self._G, lower=1, clean=1)
+            if info != 0:
+                raise GPNumericalError(f"I + Phi Lambda^-1 Phi^T not positive definite "
+                                       f"(n = {self._n}, M = {M})")
+            Binv, _ = scipy.linalg.lapack.dpotri(LB, lower=1)
+            Binv = np.tril(Binv) + np.tril(Binv, -1).T
+            # I - B^-1 is positive semi-definite (B >= I); rounding can leave it -1e-16.
+            R = jittered_cholesky(np.eye(M) - Binv, 1.0, 1e-8)
+            W = scipy.linalg.blas.dtrmm(1.0, R, self._Lu_inv, lower=1, trans_a=1)
+            self._derived = (Binv, W)
+        return self._derived
+
+    @property
+    def _b(self) -> np.ndarray:
+        return np.concatenate([[self.prior_mean], self.prior_slope])
+
+    def _alpha(self) -> np.ndarray:
+        Binv, _ = self._solve()
+        c = self._P[:, 0] - self._P[:, 1:] @ self._b  # Phi Lambda^-1 (y - m(X))
+        return self._Lu_inv.T @ (Binv @ c)
+
+    # --- the exact GP's interface -------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return self._n
+
+    @property
+    def X(self) -> np.ndarray:
+        v = self._Xs[: self._n]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def y(self) -> np.ndarray:
+        v = self._ys[: self._n]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the statistics, the derived factor and the stored readings."""
+        arrays = [self._G, self._P, self._T, self._Lu_inv, self.Z, self._Xs, self._ys]
+        if self._derived is not None:
+            arrays += list(self._derived)
+        return int(sum(a.nbytes for a in arrays))
+
+    def cholesky(self, S: np.ndarray) -> np.ndarray:
+        return jittered_cholesky(S, self.kernel.variance, self.jitter_max, f" (n = {self._n})")
+
+    def mean_function(self, X: np.ndarray) -> np.ndarray:
+        return self.prior_mean + np.atleast_2d(X) @ self.prior_slope
+
+    def add(self, X: np.ndarray, y: np.ndarray) -> None:
+        """Condition on readings y (m,) at X (m, 2): O(m M^2)."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        y = np.atleast_1d(np.asarray(y, dtype=float))
+        if X.ndim != 2 or X.shape[1] != 2 or y.shape != (X.shape[0],):
+            raise ValueError(f"X must be (m, 2) and y (m,), got {X.shape} and {y.shape}")
+        check_finite("X", X)
+        check_finite("y", y)
+        m, n = len(y), self._n
+        if m == 0:
+            return
+        if n + m > len(self._ys):
+            cap = max(2 * len(self._ys), n + m)
+            Xs, ys = np.zeros((cap, 2)), np.zeros(cap)
+            Xs[:n], ys[:n] = self._Xs[:n], self._ys[:n]
+            self._Xs, self._ys = Xs, ys
+        self._Xs[n:n + m], self._ys[n:n + m] = X, y
+        self._n = n + m
+        for i in range(0, m, _CHUNK):  # bounded temporaries: K(Z, X) is M x chunk
+            self._accumulate(X[i:i + _CHUNK], y[i:i + _CHUNK])
+
+    def factor(self) -> Factor:
+        return Factor(self.Z, self._solve()[1], self._alpha())
+
+    def posterior(self, Xs: np.ndarray, grad: bool = True) -> Posterior:
+        """Mean, variance and mean gradient at Xs (m, 2) (the equations above)."""
+        Xs = np.atleast_2d(np.asarray(Xs, dtype=float))
+        check_finite("Xs", Xs)
+        f = self.factor()
+        if grad:
+            Ksu, grad_mean = self.kernel.cov_and_grad_dot(Xs, self.Z, f.alpha)
+            grad_mean = grad_mean + self.prior_slope
+        else:
+            Ksu = self.kernel(Xs, self.Z)
+            grad_mean = np.full_like(Xs, np.nan)
+        V = f.W @ Ksu.T
+        var = np.maximum(self.kernel.diag(Xs) - np.einsum("ij,ij->j", V, V), 0.0)
+        return Posterior(self.mean_function(Xs) + Ksu @ f.alpha, var, grad_mean)
+
+    def covariance(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """Posterior covariance of f between A (p, 2) and B (q, 2): (p, q)."""
+        A, B = np.atleast_2d(A), np.atleast_2d(B)
+        W = self._solve()[1]
+        return self.kernel(A, B) - (W @ self.kernel(self.Z, A)).T @ (W @ self.kernel(self.Z, B))
+
+    def set_prior_mean(self, constant: float, slope=(0.0, 0.0)) -> None:
+        """Make c + s . x the prior mean: O(M^2)."""
+        slope = np.array(slope, dtype=float)
+        if not (np.isfinite(constant) and slope.shape == (2,) and np.all(np.isfinite(slope))):
+            raise ValueError(f"prior mean must be finite with a 2-D slope, got {constant}, "
+                             f"{slope}")
+        self.prior_mean, self.prior_slope = float(constant), slope
+
+    def gls_mean(self, trend: bool = False, slope_std: float = 1.0,
+                 constant_prior: tuple[float, float] | None = None
+                 ) -> tuple[float, np.ndarray]:
+        """GaussianProcess.gls_mean under the sparse model's covariance Sigma = Phi^T Phi +
+        Lambda, whose inverse is Lambda^-1 - Lambda^-1 Phi^T B^-1 Phi Lambda^-1 (Woodbury):
+        [y, H]^T Sigma^-1 [y, H] = T - P^T B^-1 P."""
+        if self._n == 0:
+            return self.prior_mean, self.prior_slope.copy()
+        Binv, _ = self._solve()
+        Q = self._T - self._P.T @ Binv @ self._P
+        HH, Hy = Q[1:, 1:], Q[1:, 0]
+        if not trend:
+            if constant_prior is not None:
+                c0, tau2 = constant_prior
+                return float((Hy[0] + c0 / tau2) / (HH[0, 0] + 1.0 / tau2)), np.zeros(2)
+            return float(Hy[0] / HH[0, 0]), np.zeros(2)
+        b = np.linalg.solve(HH + np.diag([0.0, 1.0, 1.0]) / slope_std**2, Hy)
+        return float(b[0]), b[1:].copy()
+
+    def set_hyperparameters(self, kernel: Kernel, noise_var: float) -> bool:
+        """Adopt a new kernel and noise variance: a new grid, the statistics summed again
+        (O(n M^2)) only if they differ. Returns whether they were rebuilt."""
+        if kernel == self.kernel and float(noise_var) == self.noise_var:
+            return False
+        if not (np.isfinite(noise_var) and noise_var > 0):
+            raise ValueError(f"a sparse GP needs noise_var > 0, got {noise_var}")
+        self.epoch += 1
+        self._set_kernel(kernel, float(noise_var))
+        return True
+
+    @contextlib.contextmanager
+    def fantasy(self, X: np.ndarray, y: np.ndarray | None = None,
+                rng: np.random.Generator | None = None) -> Iterator[np.ndarray]:
+        """GaussianProcess.fantasy: condition on hypothetical readings for a `with` block
+        (y given, drawn with rng, or the posterior mean), then restore the statistics."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        if y is None:
+            post = self.posterior(X, grad=False)
+            y = post.mean
+            if rng is not None:
+                cov = self.covariance(X, X) + self.noise_var * np.eye(len(X))
+                y = y + self.cholesky(0.5 * (cov + cov.T)) @ rng.standard_normal(len(X))
+        saved = (self._n, self._G.copy(), self._P.copy(), self._T.copy(), self._derived)
+        self.add(X, y)
+        try:
+            yield np.asarray(y)
+        finally:
+            self._n, self._G, self._P, self._T, self._derived = saved
+            self.epoch += 1
