@@ -117,6 +117,12 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help=f"the terrain belief: exact (the dense GP), local (planned on its "
                         f"exact local posterior) or sparse (an inducing-point map bounded in "
                         f"memory) (default {M.belief})")
+    p.add_argument("--samples-per-action", type=int, default=None, metavar="N",
+                   help=f"readings the kinematic link takes along each action, the sensor's "
+                        f"rate (default {M.samples_per_action}, the paper's)")
+    p.add_argument("--reward-points", type=int, default=None, metavar="N",
+                   help=f"the points of each action the reward sums over (default "
+                        f"{M.reward_points}, the paper's)")
     p.add_argument("--refit-every", type=int, default=None, metavar="N",
                    help=f"refit a learned belief every N steps (default {M.refit_every})")
     p.add_argument("--config", default=None, metavar="TOML",

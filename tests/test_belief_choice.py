@@ -1,5 +1,6 @@
-"""The mission's `belief` key: the sparse map and the local planner against the exact GP
-in real kinematic flights."""
+"""The mission's `belief` key (the sparse map and the local planner against the exact GP)
+and its reading rate (`samples_per_action`, apart from `reward_points`), in real
+kinematic flights."""
 
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ def fly(config: MissionConfig):
     terrain = make_terrain(config.terrain, terrain_stream(config.seed), config.terrain_size)
     start_rng, planner_rng, sensor_rng = mission_streams(config.seed, 0,
                                                          planner_index(config.planner))
-    link = KinematicLink(terrain, config.noise_std, sensor_rng)
+    link = KinematicLink(terrain, config.noise_std, sensor_rng,
+                         samples_per_action=config.samples_per_action)
     return run_mission(config, link, build_planner(config, planner_rng), terrain, start_rng,
                        learner=make_learner(config, planner_rng))
 
@@ -53,3 +55,22 @@ def test_a_bopomdp_flight_plans_on_the_sparse_map_and_on_the_local_posterior():
 def test_an_unknown_belief_is_refused_naming_the_key():
     with pytest.raises(ConfigError, match="belief"):
         MissionConfig(belief="dense")
+
+
+def test_readings_at_the_sensor_rate_are_apart_from_the_reward_points():
+    config = MissionConfig(terrain="two_pits", planner="myopic", steps=3, seed=6,
+                           samples_per_action=64, belief="sparse")
+    seen = []
+    terrain = make_terrain(config.terrain, terrain_stream(config.seed))
+    start_rng, planner_rng, sensor_rng = mission_streams(config.seed, 0,
+                                                         planner_index(config.planner))
+    link = KinematicLink(terrain, config.noise_std, sensor_rng, samples_per_action=64)
+    result = run_mission(config, link, build_planner(config, planner_rng), terrain, start_rng,
+                         on_step=lambda rec: seen.append((len(rec.samples.z),
+                                                          len(rec.action.points))))
+    # Every reading of the 64-per-action sensor enters the belief, while the reward sums
+    # over each action's 8 points.
+    assert seen == [(64, 8)] * 3 and result.belief.n == 3 * 64
+    assert MissionConfig.from_dict({"samples": 5}).reward_points == 5  # old run folders
+    with pytest.raises(ConfigError, match="samples_per_action"):
+        MissionConfig(samples_per_action=0)

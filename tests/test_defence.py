@@ -133,4 +133,4 @@ def test_no_rejected_reading_reaches_the_belief(tmp_path):
     np.testing.assert_array_equal(result.samples_xy, acc[:, :2])
     np.testing.assert_array_equal(result.samples_z, acc[:, 2])
     assert sum(result.rejected[k] for k in ("gate", "stuck")) > 0
-    assert len(rows) == 5 * config.samples
+    assert len(rows) == 5 * config.reward_points

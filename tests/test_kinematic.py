@@ -39,6 +39,24 @@ def test_noiseless_samples_are_the_terrain_at_the_action_points(terrain):
     np.testing.assert_allclose(samples.t, np.arange(1, 9) / 8, rtol=1e-12)
 
 
+@pytest.mark.parametrize("rate", [3, 8, 64])
+def test_readings_come_at_the_sensor_rate_evenly_along_the_spline(terrain, rate):
+    link = KinematicLink(terrain, noise_std=0.0, rng=np.random.default_rng(1),
+                         samples_per_action=rate)
+    link.start(Pose(-3.0, 0.0, 0.3), altitude=3.0)
+    actions = ActionSet(bounds=None)
+    action = actions.all_actions(link.pose())[0]  # the sharpest turn: uneven u spacing
+    samples = link.fly(action)
+    assert samples.xy.shape == (rate, 2)
+    # Equal arc-length spacing, the last at the end: the oracle is an ActionSet with that
+    # many sample points (its own arc-length tables), to their 1e-7 L trapezoid error.
+    dense = ActionSet(bounds=None, samples=rate).all_actions(Pose(-3.0, 0.0, 0.3))[0]
+    np.testing.assert_allclose(samples.xy, dense.points, atol=1e-6)
+    np.testing.assert_allclose(samples.t, np.arange(1, rate + 1) / rate, rtol=1e-12)
+    if rate == 8:  # the paper's rate: the action's own points, to the bit
+        np.testing.assert_array_equal(samples.xy, action.points)
+
+
 def test_noise_has_the_configured_std_and_zero_mean(terrain):
     link = KinematicLink(terrain, noise_std=0.1, rng=np.random.default_rng(2))
     link.start(Pose(-4.0, -4.0, np.pi / 4), altitude=3.0)
@@ -74,7 +92,9 @@ def test_altitude_must_clear_the_terrain():
 
 
 @pytest.mark.parametrize("kwargs", [{"noise_std": -0.1}, {"noise_std": float("nan")},
-                                    {"noise_std": 0.1, "speed": 0.0}])
+                                    {"noise_std": 0.1, "speed": 0.0},
+                                    {"noise_std": 0.1, "samples_per_action": 0},
+                                    {"noise_std": 0.1, "samples_per_action": 2.5}])
 def test_bad_parameters(terrain, kwargs):
     with pytest.raises(LinkError):
         KinematicLink(terrain, rng=np.random.default_rng(0), **kwargs)

@@ -97,7 +97,8 @@ def make_link(options: LinkOptions, terrain: Terrain, config: MissionConfig,
     if options.kind == "kinematic":
         from flight.links.kinematic import KinematicLink
 
-        return KinematicLink(terrain, config.noise_std, rng, speed=config.speed)
+        return KinematicLink(terrain, config.noise_std, rng, speed=config.speed,
+                             samples_per_action=config.samples_per_action)
     if options.kind == "twin":
         try:
             from flight.links.twin import mission_twin_link

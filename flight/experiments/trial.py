@@ -140,7 +140,8 @@ def run_trial(config: ExperimentConfig, planner: str, trial: int) -> TrialResult
 
         link = mission_twin_link(terrain, mission, sensor_rng)
     else:
-        link = KinematicLink(terrain, mission.noise_std, sensor_rng, speed=mission.speed)
+        link = KinematicLink(terrain, mission.noise_std, sensor_rng, speed=mission.speed,
+                             samples_per_action=mission.samples_per_action)
     result = run_mission(mission, link, build_planner(mission, planner_rng), terrain, start_rng,
                          learner=make_learner(mission, learning_stream(mission.seed, trial,
                                                                        index)))

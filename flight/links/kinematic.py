@@ -25,10 +25,12 @@ class KinematicLink:
         metres (the paper's epsilon ~ N(0, sigma_n^2)); >= 0.
     rng: the only source of the sensor noise.
     speed: constant ground speed along the splines, m/s (> 0); it only sets the time stamps.
+    samples_per_action: readings per action at equal arc-length spacing (the sensor's rate
+        at that speed), or None for the action's own sample points.
     """
 
     def __init__(self, terrain: Terrain, noise_std: float, rng: np.random.Generator,
-                 speed: float = 1.0) -> None:
+                 speed: float = 1.0, samples_per_action: int | None = None) -> None:
         if not (np.isfinite(noise_std) and noise_std >= 0):
             raise LinkError(f"sensor noise std must be >= 0 m, got {noise_std}")
         if not (np.isfinite(speed) and speed > 0):
@@ -36,6 +38,12 @@ class KinematicLink:
         self.terrain = terrain
         self.noise_std = float(noise_std)
         self.speed = float(speed)
+        if samples_per_action is not None and (isinstance(samples_per_action, bool)
+                                               or int(samples_per_action) != samples_per_action
+                                               or samples_per_action < 1):
+            raise LinkError(f"samples per action must be a positive integer, got "
+                            f"{samples_per_action}")
+        self.samples_per_action = samples_per_action
         self._rng = rng
         self._pose: Pose | None = None
         self._altitude = float("nan")
@@ -59,15 +67,19 @@ class KinematicLink:
         return self._pose
 
     def fly(self, action: Action) -> RangeSamples:
-        """Follow `action` exactly and sample the ground at `action.points`.
+        """Follow `action` exactly and sample the ground at M points at equal arc-length
+        spacing, the last at its end: `action.points`, or samples_per_action of them.
 
-        Returns xy = action.points (M, 2) m, z = true height + N(0, noise_std^2) (M,) m,
+        Returns xy (M, 2) m, z = true height + N(0, noise_std^2) (M,) m,
         all valid, t = arrival time at each point (M,) s, range_m = altitude - z (M,) m.
         """
         if self._pose is None:
             raise LinkError("the kinematic link has not been started")
-        xy = np.array(action.points, dtype=float)
-        m = xy.shape[0]
+        m = self.samples_per_action or len(action.points)
+        if m == len(action.points):
+            xy = np.array(action.points, dtype=float)
+        else:
+            xy = action.position(action.u_at_distance(action.length * np.arange(1, m + 1) / m))
         z = self.terrain.height(xy) + self.noise_std * self._rng.standard_normal(m)
         # Samples at equal arc-length spacing along the spline, the last one at its end.
         s = action.length * np.arange(1, m + 1) / m

@@ -100,7 +100,7 @@ def make_action_set(config: MissionConfig, terrain: Terrain) -> ActionSet:
     TURN_BACK_SWING action lengths, the most a turn-back swings out from any pose the
     actions can reach (tests: test_a_long_random_walk_never_leaves_the_area), so no sample
     leaves the area."""
-    return ActionSet(length=float(config.action_length), samples=int(config.samples),
+    return ActionSet(length=float(config.action_length), samples=int(config.reward_points),
                      bounds=terrain.bounds,
                      margin=float(config.margin)
                      + TURN_BACK_SWING * float(config.action_length))

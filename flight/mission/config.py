@@ -51,7 +51,7 @@ BELIEFS = ("exact", "local", "sparse")
 MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
 LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
-                  "belief")
+                  "belief", "samples_per_action", "reward_points")
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,12 @@ class MissionConfig:
     steps: actions flown (> 0).
     altitude: flight altitude, metres ENU z; must clear the terrain.
     action_length: arc length of each spline action, metres (> 0; the paper: unit length).
-    samples: rangefinder samples per action (> 0; the paper: 8).
+    reward_points: the sample points of each action the reward sums over (Eq.
+        traj_val_belief; > 0; the paper: 8), a planner parameter; the twin's rangefinder
+        also fires at them.
+    samples_per_action: readings the kinematic link takes along each action, at equal
+        arc-length spacing (> 0; the paper: 8): the sensor's rate, independent of the
+        reward's points.
     margin: how far inside the terrain's edges samples must stay, metres (>= 0).
     kappa: exploration-exploitation weight of Eq. traj_val_belief (>= 0).
     depth: MCTS look-ahead in actions (> 0; the paper: 3).
@@ -108,7 +113,8 @@ class MissionConfig:
     steps: int = setting(25, integer(1))
     altitude: float = setting(3.0, number())
     action_length: float = setting(1.0, number(0, strict=True))
-    samples: int = setting(8, integer(1))
+    reward_points: int = setting(8, integer(1))
+    samples_per_action: int = setting(8, integer(1))
     margin: float = setting(0.1, number(0))
     kappa: float = setting(10.0, number(0))
     depth: int = setting(3, integer(1))
@@ -164,7 +170,11 @@ class MissionConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config",
                   **overrides: Any) -> MissionConfig:
-        """Build from a mapping of MissionConfig keys; an unknown key is a ConfigError."""
+        """Build from a mapping of MissionConfig keys; an unknown key is a ConfigError. The
+        key `samples` of earlier run folders is read as reward_points, which it was."""
+        data = dict(data)
+        if "samples" in data and "reward_points" not in data:
+            data["reward_points"] = data.pop("samples")
         return from_mapping(cls, data, source, **overrides)
 
     def override(self, **changes: Any) -> MissionConfig:
