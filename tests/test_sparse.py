@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from planner.gp import GaussianProcess
+from planner.hyper import HyperPriors, LogNormalPrior, fit_hyperparameters
 from planner.kernels import RBF, Matern52
 from planner.lookahead import Lookahead
 from planner.sparse import SparseGP, inducing_grid
@@ -152,3 +153,19 @@ def test_bad_settings_are_refused():
         SparseGP(RBF(), (1.0, 0.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="must be finite"):
         SparseGP(RBF(), BOUNDS).add(np.array([[np.nan, 0.0]]), np.array([1.0]))
+
+
+def test_a_refit_of_the_sparse_map_fits_on_a_bounded_subset():
+    rng = np.random.default_rng(6)
+    X, y = data(rng, 1200)
+    b = sparse(RBF(0.5, 1.5), X, y)
+    priors = HyperPriors(LogNormalPrior(0.5, 1.5, (0.01, 100.0)),
+                         LogNormalPrior(1.0, 0.7, (0.2, 10.0)),
+                         LogNormalPrior(NOISE, 1.0, (1e-6, 1.0)))
+    fit = fit_hyperparameters(b, priors, "bayes", c0=0.0)
+    # The fit's cost is bounded by its 400 readings (planner.hyper.fit_subset), not by n;
+    # the map then adopts the fitted kernel (its statistics summed again once).
+    assert fit.points == 400 and fit.refactored
+    assert b.kernel == fit.kernel and b.n == 1200
+    # The data: unit-amplitude sines at 5 cm noise; the fit finds a noise near 0.05^2.
+    assert 0.5 * NOISE < b.noise_var < 2 * NOISE
