@@ -71,7 +71,8 @@ class PathBelief:
 class Lookahead:
     """The root belief of one planning step and the fantasies of its tree search.
 
-    gp: the belief (read, never modified). kappa, kind, sigma, units: the reward
+    gp: the belief (read, never modified): a GaussianProcess, or any belief with `factor()`
+        and the prior mean (planner/sparse.py). kappa, kind, sigma, units: the reward
     (planner.reward; units "paper" or "kernel", the latter read from gp's kernel).
     fantasy: "mean" (observations equal to the posterior mean) or "sample" (drawn from the
     posterior with the Generator given to `step`).
