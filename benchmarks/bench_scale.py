@@ -1,6 +1,7 @@
 """Planning and belief costs as the readings grow: the sparse map against the exact GP.
 
 Run: .venv/bin/python benchmarks/bench_scale.py [--sizes 400,4000,12000,100000] [--steps 8]
+     [--size 10] [--beliefs exact,local,sparse]
 On the 10 x 10 m two_pits terrain, n readings along a mission-like path (mission_data.py,
 8 per 1 m action, 5 cm noise; at 100,000 that is 12.5 km of flight over the same area, the
 densest case), fixed hyper-parameters (RBF, variance 0.25 m^2, length scale 1 m, noise
@@ -55,9 +56,9 @@ def memory_mb(belief) -> float:
     return (belief.W.shape[0] ** 2 + 3 * belief.n) * 8 / 1e6
 
 
-def measure(kind: str, n: int, steps: int) -> tuple[float, float, float]:
+def measure(kind: str, n: int, steps: int, size: float) -> tuple[float, float, float]:
     """(median planning time s, memory MB, median time to add 20 readings s)."""
-    terrain = two_pits(np.random.default_rng(0))
+    terrain = two_pits(np.random.default_rng(0), size=(size, size))
     extra = steps * 8 + 30 * 20
     X, y, poses = mission_readings(terrain, n + extra, np.random.default_rng(n))
     belief = make(kind, terrain.bounds, n + extra)
@@ -85,17 +86,21 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--sizes", default="400,4000,12000,100000")
     parser.add_argument("--steps", type=int, default=8)
+    parser.add_argument("--size", type=float, default=10.0,
+                        help="the square area's side, metres (the local posterior pays on "
+                             "areas large against the tree's reach plus its radius)")
+    parser.add_argument("--beliefs", default="exact,local,sparse")
     args = parser.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     print(f"{'n':>7} {'belief':<7} {'plan (ms)':>10} {'x own 400':>10} {'x exact 400':>12} "
           f"{'memory (MB)':>12} {'add 20 (ms)':>12} {'x own 400':>10}")
     base: dict[str, tuple[float, float]] = {}
     for n in sizes:
-        for kind in ("exact", "local", "sparse"):
+        for kind in args.beliefs.split(","):
             if kind != "sparse" and n > EXACT_MAX:
                 print(f"{n:7d} {kind:<7} {'skipped: an n x n factor':>36}")
                 continue
-            t, mem, add = measure(kind, n, args.steps)
+            t, mem, add = measure(kind, n, args.steps, args.size)
             base.setdefault(kind, (t, add))
             exact = base.get("exact", (t, add))[0]
             print(f"{n:7d} {kind:<7} {t * 1e3:10.1f} {t / base[kind][0]:9.2f}x "

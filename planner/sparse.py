@@ -10,8 +10,9 @@ and adding m readings costs O(m M^2) at any n. With Kuu = Lu Lu^T, Phi = Lu^-1 K
   mean(x) = m(x) + a^T B^-1 c,   var(x) = k(x, x) - a^T (I - B^-1) a,   a = Lu^-1 k(Z, x)
 (Quinonero-Candela & Rasmussen 2005, Eqs. 20-21 and 24, in the whitened form of GPflow's
 SGPR). Both statistics are sums over readings, Lambda_i depending on reading i alone, so
-`add` accumulates them; Phi Lambda^-1 [y, 1, x, y] and [y, H]^T Lambda^-1 [y, H] are kept
-too, so the prior mean changes (and its GLS estimate) cost O(M^2), as in planner/gp.py.
+`add` accumulates them; with H = [1, x1, x2] the prior mean's basis at the readings,
+Phi Lambda^-1 [y, H] and [y, H]^T Lambda^-1 [y, H] are kept too, so a change of the prior
+mean (and its GLS estimate) costs O(M^2), as in planner/gp.py.
 
 The tree search (planner/lookahead.py) sees this belief as a `Factor`: basis Z,
 alpha = Lu^-T B^-1 c, and W = R^T Lu^-1 with R R^T = I - B^-1, so the root covariance is
@@ -110,7 +111,7 @@ class SparseGP:
         Lu = jittered_cholesky(Kuu, kernel.variance, self.jitter_max, f" (Kuu, M = {M})")
         self._Lu_inv = scipy.linalg.solve_triangular(Lu, np.eye(M), lower=True)
         self._G = np.zeros((M, M))  # Phi Lambda^-1 Phi^T
-        self._P = np.zeros((M, 4))  # Phi Lambda^-1 [y, 1, x, y]
+        self._P = np.zeros((M, 4))  # Phi Lambda^-1 [y, H], H = [1, x1, x2]
         self._T = np.zeros((4, 4))  # [y, H]^T Lambda^-1 [y, H]
         self._derived = None
         for i in range(0, self._n, _CHUNK):
