@@ -45,11 +45,13 @@ TERRAIN_SIZE = optional(vector(2, number(0, strict=True), "two positive lengths 
 START = optional(vector(3, number(), "(x, y, heading)"))
 BOUNDS = vector(2, number(0, strict=True), "two positive numbers (low, high)")
 HYPER_MODES = ("fixed", "learned")
+BELIEFS = ("exact", "local", "sparse")
 
 
 MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
-LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units")
+LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
+                  "belief", "samples_per_action", "reward_points")
 
 
 @dataclass(frozen=True)
@@ -63,7 +65,12 @@ class MissionConfig:
     steps: actions flown (> 0).
     altitude: flight altitude, metres ENU z; must clear the terrain.
     action_length: arc length of each spline action, metres (> 0; the paper: unit length).
-    samples: rangefinder samples per action (> 0; the paper: 8).
+    reward_points: the sample points of each action the reward sums over (Eq.
+        traj_val_belief; > 0; the paper: 8), a planner parameter; the twin's rangefinder
+        also fires at them.
+    samples_per_action: readings the kinematic link takes along each action, at equal
+        arc-length spacing (> 0; the paper: 8): the sensor's rate, independent of the
+        reward's points.
     margin: how far inside the terrain's edges samples must stay, metres (>= 0).
     kappa: exploration-exploitation weight of Eq. traj_val_belief (>= 0).
     depth: MCTS look-ahead in actions (> 0; the paper: 3).
@@ -72,6 +79,10 @@ class MissionConfig:
     reward_units: "paper" (metres and slopes as they are) or "kernel" (slopes and sigma in
         the belief kernel's own units: the paper's sum under its fixed unit kernel, and a
         kappa whose balance does not move with the learned kernel's scale); planner/reward.py.
+    belief: the terrain belief (flight.mission.build.make_belief): "exact" (the dense GP,
+        planner/gp.py), "local" (the exact GP, planned on through its exact local posterior,
+        planner/local.py) or "sparse" (an inducing-point map bounded in memory, planned on
+        with exact fantasies, planner/sparse.py).
     kernel: GP kernel name in planner.kernels.KERNELS.
     kernel_variance: kernel signal variance, m^2 (> 0).
     lengthscale: kernel length-scale, metres (> 0).
@@ -102,13 +113,15 @@ class MissionConfig:
     steps: int = setting(25, integer(1))
     altitude: float = setting(3.0, number())
     action_length: float = setting(1.0, number(0, strict=True))
-    samples: int = setting(8, integer(1))
+    reward_points: int = setting(8, integer(1))
+    samples_per_action: int = setting(8, integer(1))
     margin: float = setting(0.1, number(0))
     kappa: float = setting(10.0, number(0))
     depth: int = setting(3, integer(1))
     iterations: int = setting(300, integer(1))
     sigma: str = setting("std", one_of(SIGMA_READINGS))
     reward_units: str = setting("paper", one_of(REWARD_UNITS))
+    belief: str = setting("exact", one_of(BELIEFS))
     kernel: str = setting("rbf", one_of(lambda: KERNELS, "kernel"))
     kernel_variance: float = setting(1.0, number(0, strict=True))
     lengthscale: float = setting(1.0, number(0, strict=True))
@@ -157,7 +170,11 @@ class MissionConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config",
                   **overrides: Any) -> MissionConfig:
-        """Build from a mapping of MissionConfig keys; an unknown key is a ConfigError."""
+        """Build from a mapping of MissionConfig keys; an unknown key is a ConfigError. The
+        key `samples` of earlier run folders is read as reward_points, which it was."""
+        data = dict(data)
+        if "samples" in data and "reward_points" not in data:
+            data["reward_points"] = data.pop("samples")
         return from_mapping(cls, data, source, **overrides)
 
     def override(self, **changes: Any) -> MissionConfig:

@@ -189,7 +189,7 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
         start = Pose(*config.start)
     else:
         start = draw_start_pose(terrain, config.margin, rng)
-    belief = make_belief(config)
+    belief = make_belief(config, terrain.bounds)
     again = resume is not None and replayable(link)  # the link flies the logged steps again
     if out_dir is not None and again and resume.cut is not None:
         drop_rows_after(Path(out_dir) / OBSERVATIONS_FILE, resume.step)
