@@ -25,6 +25,7 @@ from flight.mission.build import build_planner, check_altitude, make_learner, mi
 from flight.mission.config import MissionConfig
 from flight.mission.defence import DefenceConfig
 from flight.mission.guard import MissionGuard
+from flight.mission.logs import DISK_FULL_ERRNOS
 from flight.mission.loop import OBSERVATIONS_FILE, STEPS_FILE, MissionResult, run_mission
 from flight.mission.resume import (
     RUN_INFO,
@@ -35,11 +36,12 @@ from flight.mission.resume import (
 )
 from flight.mission.streams import learning_stream, mission_streams, planner_index
 from flight.output import pictures
-from flight.output.durable import write_json
+from flight.output.durable import os_error_text, write_json
 from flight.output.mission_viz import MissionViz
 from flight.output.recorder import (
     MODES,
     FlightRecorder,
+    RecorderError,
     RecorderProcess,
     VizConfig,
     viewer_executable,
@@ -49,12 +51,13 @@ from flight.output.run_folder import RunFolder, open_new_folder
 from twin.faults import FaultSpec, parse_fault
 from twin.models.terrain_gen import Terrain
 
-EXIT_FAILSAFE = 3  # a failsafe stopped the flight (link lost, too low, geofence)
+EXIT_FAILSAFE = 3  # a failsafe stopped the flight (link lost, too low, geofence, disk full)
+EXIT_RECORDING_LOST = 1  # the flight and its results are whole; its rerun recording is not
 SUMMARY, RECONSTRUCTION, BELIEF = "summary.json", "reconstruction.ply", "belief.png"
 FLY_FILES = (OBSERVATIONS_FILE, STEPS_FILE, RUN_INFO, SUMMARY, RECONSTRUCTION, BELIEF,
              RECORDING, RESUMED_RECORDING, "flight-resume-*.rrd")
 LINK_KINDS = ("kinematic", "twin")  # besides MAVLink addresses
-FAILSAFE_STATUSES = ("link_lost", "low_altitude", "geofence_breach")
+FAILSAFE_STATUSES = ("link_lost", "low_altitude", "geofence_breach", "disk_full")
 DEFAULT_LINK_TIMEOUT_S = 10.0
 
 
@@ -220,7 +223,8 @@ def _measured(folder: RunFolder) -> bool:
 
 
 def run(args, flags: dict[str, Any], signing_key: bytes | None = None) -> int:
-    """Fly; returns the exit status (0, or EXIT_FAILSAFE when a link failsafe stopped it)."""
+    """Fly; returns the exit status (0; EXIT_FAILSAFE when a failsafe stopped it, a full
+    disk included; EXIT_RECORDING_LOST when only the rerun recording failed)."""
     # The recorder's process starts first, so that its imports (rerun, matplotlib, the GP)
     # run beside this process's own (MuJoCo, the planner) and the twin's build.
     # A spawn without a viewer is refused before any process starts (plan_flight says why).
@@ -261,44 +265,96 @@ def _fly(args, plan: FlightPlan, folder: RunFolder, process: RecorderProcess | N
         write_run_info(out, {"config": config.to_dict(), "link": plan.link.kind,
                              "faults": [str(f) for f in plan.faults]})
     recorder = FlightRecorder(plan.viz, altitude=config.altitude, process=process)
-    with contextlib.ExitStack() as stack:
-        stack.callback(recorder.close)
-        say = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-        link = make_link(plan.link, plan.terrain, config, sensor_rng, plan.faults, say)
-        stack.callback(link.close)
-        mviz = MissionViz(recorder, plan.terrain)
+    try:
+        with contextlib.ExitStack() as stack:
+            say = None if args.quiet else (lambda line: print(line, file=sys.stderr,
+                                                               flush=True))
+            link = make_link(plan.link, plan.terrain, config, sensor_rng, plan.faults, say)
+            stack.callback(link.close)
+            mviz = MissionViz(recorder, plan.terrain)
 
-        def progress(rec) -> None:
-            mviz.on_step(rec)
-            if not args.quiet:
-                print(f"step {rec.step:3d}/{config.steps}: reward {rec.reward:8.3f}, "
-                      f"accumulated {rec.accumulated:9.3f}, planning "
-                      f"{rec.planning_time_s:6.2f} s, end ({rec.action.end.x:+.2f}, "
-                      f"{rec.action.end.y:+.2f}) m", flush=True)
+            def progress(rec) -> None:
+                mviz.on_step(rec)
+                if not args.quiet:
+                    print(f"step {rec.step:3d}/{config.steps}: reward {rec.reward:8.3f}, "
+                          f"accumulated {rec.accumulated:9.3f}, planning "
+                          f"{rec.planning_time_s:6.2f} s, end ({rec.action.end.x:+.2f}, "
+                          f"{rec.action.end.y:+.2f}) m", flush=True)
 
-        t0 = time.perf_counter()
-        result = run_mission(config, link, planner, plan.terrain, start_rng, out_dir=out,
-                             on_step=progress, defence=DefenceConfig(), resume=plan.resume,
-                             guard=plan.guard, learner=learner)
-        link.land()
-    wall = time.perf_counter() - t0
-    grid = pictures.grid_predictions(result.belief, plan.terrain, config.grid)
-    write_json(out / SUMMARY, flight_summary(result, plan, link, grid, wall))
-    pictures.write_reconstruction_ply(out / RECONSTRUCTION, grid)
-    pictures.plot_belief(out / BELIEF, grid, plan.terrain, result.path)
+            t0 = time.perf_counter()
+            result = run_mission(config, link, planner, plan.terrain, start_rng, out_dir=out,
+                                 on_step=progress, defence=DefenceConfig(),
+                                 resume=plan.resume, guard=plan.guard, learner=learner)
+            link.land()
+        wall = time.perf_counter() - t0
+        # The results first, the recording last: a recording that fails costs only itself.
+        refused = _write_results(out, result, plan, link, wall)
+    except BaseException:
+        with contextlib.suppress(RecorderError):  # the flight's own error is the one to say
+            recorder.close()
+        raise
     print(f"RMSE {result.metrics['rmse']:.4f} m (flat plane at the true mean "
           f"{result.metrics['flat_rmse']:.4f} m, prior {result.metrics['prior_rmse']:.4f} m), "
           f"WRMSE {result.metrics['wrmse']:.4f} m, MNLL {result.metrics['mnll']:.3f}; "
           f"wrote {out}")
-    return _failsafe_exit(result)
+    lost = None
+    try:
+        recorder.close()
+    except RecorderError as exc:
+        lost = " ".join(str(exc).split())
+    return _exit_status(result, out, refused, lost)
 
 
-def _failsafe_exit(result: MissionResult) -> int:
-    """0, or EXIT_FAILSAFE with one line on stderr when a link failsafe (link lost, too
-    low, geofence) stopped the flight; a time limit is a clean stop (a line on stdout, 0)."""
+def _write_results(out: Path, result: MissionResult, plan: FlightPlan, link: DroneLink,
+                   wall_time_s: float) -> dict[str, str]:
+    """summary.json, reconstruction.ply and belief.png, each written atomically; returns
+    those a full disk refused (name -> the OS error) after trying every one: the logs
+    already hold the flight (resume rebuilds the rest)."""
+    grid = pictures.grid_predictions(result.belief, plan.terrain, plan.config.grid)
+    writes = ((SUMMARY, lambda path: write_json(
+                  path, flight_summary(result, plan, link, grid, wall_time_s))),
+              (RECONSTRUCTION, lambda path: pictures.write_reconstruction_ply(path, grid)),
+              (BELIEF, lambda path: pictures.plot_belief(path, grid, plan.terrain,
+                                                         result.path)))
+    refused = {}
+    for name, write in writes:
+        try:
+            write(out / name)
+        except OSError as exc:
+            if exc.errno not in DISK_FULL_ERRNOS:
+                raise
+            refused[name] = os_error_text(exc)
+    return refused
+
+
+def _kept(out: Path, refused: dict[str, str]) -> str:
+    """'kept observations.csv, steps.csv, ... in D': the run folder's files a user has."""
+    names = [n for n in (OBSERVATIONS_FILE, STEPS_FILE, SUMMARY, RECONSTRUCTION, BELIEF)
+             if n not in refused and (out / n).is_file()]
+    return f"kept {', '.join(names) or 'nothing'} in {out}"
+
+
+def _exit_status(result: MissionResult, out: Path, refused: dict[str, str],
+                 lost: str | None) -> int:
+    """The exit status, with at most one line on stderr: a failsafe (3, a full disk among
+    them: the logs or the results refused) wins over a lost recording (1, the flight's
+    results kept); a time limit is a clean stop (a line on stdout, 0)."""
+    recording = f"; the recording is lost ({lost})" if lost else ""
+    if result.status in FAILSAFE_STATUSES or refused:
+        if result.status in FAILSAFE_STATUSES:
+            cause = f"failsafe {result.status}: {result.reason}"
+        else:
+            name, error = next(iter(refused.items()))
+            cause = f"failsafe disk_full: writing {name}: {error}"
+        resume = (f"; resume with --resume {out} once there is space"
+                  if result.status == "disk_full" or refused else "")
+        print(f"bopomdp: error: {cause}; landed; {_kept(out, refused)}{recording}{resume}",
+              file=sys.stderr)
+        return EXIT_FAILSAFE
+    if lost:
+        print(f"bopomdp: error: the flight finished but its recording failed: {lost}; "
+              f"{_kept(out, refused)} (the flight's results are whole)", file=sys.stderr)
+        return EXIT_RECORDING_LOST
     if result.status == "time_limit":
         print(f"bopomdp: stopped: {result.reason}; landed")
-    elif result.status in FAILSAFE_STATUSES:
-        print(f"bopomdp: error: failsafe {result.status}: {result.reason}", file=sys.stderr)
-        return EXIT_FAILSAFE
     return 0

@@ -11,21 +11,25 @@ reads them back):
   noise variance, prior mean, fit count; empty with fixed hyper-parameters) so a resumed
   belief is the one the flight had, and the learner's wall time after the step.
 
-Both are appended a step at a time, flushed and fsynced (flight.output.durable): a crash
-loses nothing measured. Floats are written with repr, so they read back bit for bit. Every
+Both are appended a step at a time, fsynced (flight.output.durable): a crash loses nothing
+measured. A full disk (ENOSPC, EFBIG under a file-size limit, EDQUOT) is a failsafe,
+`DiskFull`: the mission holds and stops, the caller lands, and every row written before
+stays whole. Floats are written with repr, so they read back bit for bit. Every
 column is in docs/formats.md.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import math
 from pathlib import Path
 
+from flight.links.failsafe import FailsafeError
 from flight.links.protocol import RangeSamples
-from flight.output.durable import AppendLog
+from flight.output.durable import AppendLog, os_error_text
 from planner.actions import Pose
 
 OBSERVATION_COLUMNS = ("step", "t", "x", "y", "z", "range_m", "valid")
@@ -35,8 +39,28 @@ STEP_COLUMNS = ("step", "decision", "action_end_x", "action_end_y", "action_end_
                 "rng_state", "belief_state", "fit_time_s")
 
 
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
 class LogMismatch(ValueError):
     """An existing log whose columns are not the ones this flight writes."""
+
+
+class DiskFull(FailsafeError):
+    """A log could not be written: the disk (or the file-size limit, or the quota) is full.
+    The refused rows were cut back; what was written before is whole."""
+
+    status = "disk_full"
+
+
+def _append(log: AppendLog, text: str) -> None:
+    """log.append(text), a full disk raised as DiskFull (a failsafe: hold, stop, land)."""
+    try:
+        log.append(text)
+    except OSError as exc:
+        if exc.errno not in DISK_FULL_ERRNOS:
+            raise
+        raise DiskFull(f"writing {log.path.name}: {os_error_text(exc)}") from None
 
 
 def _csv_line(rows: list[list]) -> str:
@@ -72,7 +96,7 @@ class ObservationLog:
             if self.columns is SCREENED_COLUMNS:
                 row += [int(bool(screening.accepted[i])), screening.reason[i]]
             rows.append(row)
-        self._log.append(_csv_line(rows))
+        _append(self._log, _csv_line(rows))
 
     def close(self) -> None:
         self._log.close()
@@ -90,7 +114,7 @@ class StepLog:
               action_end: Pose | None = None, rng_state: dict | None = None,
               belief_state: dict | None = None, fit_time_s: float = 0.0) -> None:
         a = action_end if action_end is not None else Pose(math.nan, math.nan, math.nan)
-        self._log.append(_csv_line([[
+        _append(self._log, _csv_line([[
             int(step), int(decision), repr(float(a.x)), repr(float(a.y)),
             repr(float(a.heading)), repr(float(end.x)), repr(float(end.y)),
             repr(float(end.heading)), repr(float(reward)), repr(float(accumulated)),

@@ -1,13 +1,16 @@
 """Writing files so that a crash (a kill, a power cut) never leaves half of one.
 
-Logs are appended a whole record at a time, flushed and fsynced before the write returns
-(`AppendLog`): a kill leaves whole rows of every finished write, at worst a torn last line
-the reader drops. Finished files are written to a temporary sibling and renamed over the
-target (`write_atomic`): a reader sees the old file or the new one, never a mix.
+Logs are appended a whole record at a time, fsynced before the write returns (`AppendLog`):
+a kill leaves whole rows of every finished write, at worst a torn last line the reader
+drops; a full disk leaves whole rows only (the refused record is cut back). Finished files
+are written to a temporary sibling and renamed over the target (`write_atomic`): a reader
+sees the old file or the new one, never a mix, and a full disk leaves the old one.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import math
 import os
@@ -17,40 +20,63 @@ from typing import Any
 import numpy as np
 
 
-def durable_write(fh, text: str) -> None:
-    """Write `text` to the open file `fh` in one call, flush, and fsync."""
-    fh.write(text)
-    fh.flush()
-    os.fsync(fh.fileno())
+def os_error_text(exc: OSError) -> str:
+    """'File too large (EFBIG)': the OS's words and the errno's name."""
+    name = errno.errorcode.get(exc.errno, str(exc.errno)) if exc.errno else ""
+    words = exc.strerror or str(exc) or type(exc).__name__
+    return f"{words} ({name})" if name else words
 
 
 class AppendLog:
     """A text file appended to record by record, each record durable before `append`
-    returns. header: written first when the file is new or empty."""
+    returns. header: written first when the file is new or empty.
+
+    A record is written whole or not at all: a write the disk refuses (ENOSPC, EFBIG under
+    a file-size limit, EDQUOT) is cut back to the end of the last whole record before the
+    OSError is raised, so everything appended before stays parseable. The file is written
+    through its descriptor, unbuffered: no buffer holds half a record to be written later.
+    """
 
     def __init__(self, path: str | Path, header: str = "") -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.new = not self.path.exists() or self.path.stat().st_size == 0
-        self._fh = self.path.open("a", newline="")
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
         if self.new and header:
-            durable_write(self._fh, header)
+            self.append(header)
 
     def append(self, text: str) -> None:
-        durable_write(self._fh, text)
+        data = text.encode()
+        end = os.lseek(self._fd, 0, os.SEEK_END)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(self._fd, view):]
+            os.fsync(self._fd)
+        except OSError:
+            with contextlib.suppress(OSError):  # shrinking a file never needs space
+                os.ftruncate(self._fd, end)
+                os.fsync(self._fd)
+            raise
 
     def close(self) -> None:
-        self._fh.close()
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
 
 
 def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write a whole file via a temporary sibling and a rename (never half-written)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("wb") as fh:
-        fh.write(data.encode() if isinstance(data, str) else data)
-        fh.flush()
-        os.fsync(fh.fileno())
+    try:
+        with tmp.open("wb") as fh:
+            fh.write(data.encode() if isinstance(data, str) else data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except BaseException:  # a full disk, say: leave no half-written temporary behind
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
 
 

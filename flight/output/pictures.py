@@ -5,10 +5,12 @@ pictures only."""
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 
+from flight.output.durable import write_atomic
 from planner.gp import GaussianProcess
 from twin.models.terrain_gen import Terrain, grid_mesh
 
@@ -25,7 +27,7 @@ def grid_predictions(belief: GaussianProcess, terrain: Terrain, n: int) -> dict[
 
 def write_reconstruction_ply(path: Path, grid: dict[str, np.ndarray]) -> None:
     """The belief mean as a triangle mesh, vertices coloured by the belief std (viridis,
-    dark = certain)."""
+    dark = certain); written atomically (a full disk leaves no half a file)."""
     import matplotlib
     import trimesh
 
@@ -36,14 +38,15 @@ def write_reconstruction_ply(path: Path, grid: dict[str, np.ndarray]) -> None:
     span = float(np.ptp(std))
     level = (std - std.min()) / span if span > 0 else np.zeros_like(std)
     colours = (matplotlib.colormaps["viridis"](level) * 255).astype(np.uint8)
-    trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colours,
-                    process=False).export(path)
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colours,
+                           process=False)
+    write_atomic(path, mesh.export(file_type="ply"))
 
 
 def plot_belief(path: Path, grid: dict[str, np.ndarray], terrain: Terrain,
                 flown: np.ndarray) -> None:
     """belief.png: ground truth, belief mean, belief std and error, with the flown path
-    `flown` (k, >= 2) of x, y in metres."""
+    `flown` (k, >= 2) of x, y in metres; written atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -67,5 +70,7 @@ def plot_belief(path: Path, grid: dict[str, np.ndarray], terrain: Terrain,
         ax.set_ylabel("y north (m)")
         fig.colorbar(im, ax=ax, shrink=0.8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=110)
     plt.close(fig)
+    write_atomic(path, png.getvalue())

@@ -6,10 +6,11 @@ a spawned child process: each FlightRecorder method takes from the caller's obje
 child needs (the belief's new observations, the candidates' splines) and queues plain
 arrays; a thread sends them down a pipe, off the caller's thread. `RecorderProcess` is that
 child and its channel; it can be started ahead of the flight so that its imports (rerun,
-matplotlib, the GP) overlap the caller's own set-up. A child that cannot start reports it;
-the error is raised (RecorderError, one line) by the next call or by close(). close() waits
-for the child, so a file is complete when it returns; if this process dies instead, the
-child sees its pipe close and still finishes the file.
+matplotlib, the GP) overlap the caller's own set-up. A child that cannot start or go on (a
+full disk, a viewer not there or gone: flight.output.sink_watch) reports it and exits; the
+flight goes on without a recording and close() raises the error (RecorderError, one line).
+close() waits for the child, so a file is complete when it returns; if this process dies
+instead, the child sees its pipe close and still finishes the file.
 """
 
 from __future__ import annotations
@@ -202,6 +203,7 @@ class FlightRecorder:
         self.config = config
         self.altitude = float(altitude)
         self._process: RecorderProcess | None = None
+        self.failure: str | None = None  # why the recording stopped, kept for close()
         self._grid_sent = False
         self._copy: tuple | None = None  # (gp, epoch, n) the child's copy of the belief holds
         if config.mode == "off":
@@ -222,11 +224,13 @@ class FlightRecorder:
         return self._process is not None
 
     def _call(self, name: str, *args) -> None:
+        """Queue a call; a recorder that failed (its disk full, its viewer gone) is dropped
+        and its error kept for close(): a recording never stops a flight."""
         try:
             self._process.call(name, *args)
-        except RecorderError:
+        except RecorderError as exc:
             self._process = None
-            raise
+            self.failure = str(exc)
 
     # --- what is logged ------------------------------------------------------------------
     def terrain(self, terrain) -> None:
@@ -320,9 +324,12 @@ class FlightRecorder:
 
     def close(self) -> None:
         """Finish the recording: wait for the child to log everything queued and close the
-        file (complete when this returns). Raises RecorderError for what the child reported
-        or if it did not finish within CLOSE_TIMEOUT_S."""
+        file (complete when this returns). Raises RecorderError (once) for what the child
+        reported, during the flight or now, or if it did not finish within CLOSE_TIMEOUT_S."""
         if self._process is None:
+            if self.failure is not None:
+                failure, self.failure = self.failure, None
+                raise RecorderError(failure)
             return
         process, self._process = self._process, None
         finished = process.finish(self.CLOSE_TIMEOUT_S)

@@ -34,9 +34,12 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
+import time
 
 import numpy as np
 
+from flight.output.sink_watch import PipeFile, probe_viewer
 from flight.output.viewer_layout import SCALARS, Area, blueprint, series_colour
 from twin.models.terrain_gen import grid_mesh
 
@@ -50,6 +53,8 @@ ENTITIES = ("world/terrain", "world/belief", "world/north", "world/vehicle/true"
 CALLS = ("terrain", "grid", "belief_reset", "belief", "vehicle", "rays", "decision", "flown",
          "scalars")
 POLL_S = 0.25  # how often the child looks for a stop while it waits for messages
+VIEWER_CHECK_S = 2.0  # how often a connected child checks that its viewer still listens
+CLOSE_FLUSH_S = 10.0  # what a live viewer gets to take the rest of a recording
 
 
 @functools.cache
@@ -76,7 +81,8 @@ class RerunLogger:
     flight.output.recorder.VizConfig; altitude: the mapping altitude, m. The methods named
     in CALLS take the arrays the parent sends, in order."""
 
-    def __init__(self, config, altitude: float, recording_id: str | None) -> None:
+    def __init__(self, config, altitude: float, recording_id: str | None,
+                 on_sink_error=None) -> None:
         import rerun as rr
 
         self._rr = rr
@@ -88,9 +94,13 @@ class RerunLogger:
         self._current_step: int | None = None
         self._scales: dict[str, tuple[float, float]] = {}
         self._error_hi: float | None = None
+        self.config = config
+        self.file: PipeFile | None = None
         rec = rr.RecordingStream("bopomdp", recording_id=recording_id)
-        if config.mode == "file":
-            rec.save(str(config.path), default_blueprint=blueprint())
+        if config.mode == "file":  # written through a pipe: sink_watch says why
+            self.file = PipeFile(config.path, on_sink_error or (lambda text: None))
+            rec.save(self.file.writer_path, default_blueprint=blueprint())
+            self.file.opened()
         elif config.mode == "spawn":
             from rerun.sinks import spawn
 
@@ -98,6 +108,9 @@ class RerunLogger:
             spawn(executable_path=str(config.viewer), default_blueprint=blueprint(),
                   recording=rec)
         else:
+            refused = probe_viewer(config.url)
+            if refused is not None:
+                raise ConnectionError(refused)
             rec.connect_grpc(config.url, default_blueprint=blueprint())
         self._rec = rec
 
@@ -284,8 +297,12 @@ class RerunLogger:
             self._rec.log(f"plots/{name}", self._rr.Scalars([value]))
 
     def close(self) -> None:
-        self._rec.flush()
+        """Flush and disconnect (a file is complete after this); RuntimeError if a viewer
+        did not take the rest within CLOSE_FLUSH_S."""
+        self._rec.flush(timeout_sec=CLOSE_FLUSH_S)
         self._rec.disconnect()
+        if self.file is not None:
+            self.file.close(CLOSE_FLUSH_S)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -297,18 +314,31 @@ def child_main(inbox, status) -> None:
     wait for ("open", (config, altitude, recording_id)), start the recording and report
     ("ready" or "error", text) on `status`, then log every (method, args) message from
     `inbox` until None, the parent's end of the pipe closing (the parent is gone: a crash)
-    or SIGTERM; then finish the recording, so the file is complete in every case."""
+    or SIGTERM; then finish the recording, so the file is complete in every case.
+
+    A recording that cannot go on (its file refused by the disk, its viewer gone) is
+    reported as one "error" line and the child exits at once (status 1): the parent's
+    flight goes on without it. rerun's own log lines are off (RUST_LOG), so that the
+    parent's one line is all the user sees."""
     import signal
 
+    lock = threading.Lock()  # the file's thread reports too
+
     def report(kind: str, text: str) -> None:
-        try:
-            status.send((kind, text))
-        except OSError:  # the parent is gone: log what it sent all the same
-            pass
+        with lock:
+            try:
+                status.send((kind, text))
+            except OSError:  # the parent is gone: log what it sent all the same
+                pass
+
+    def give_up(text: str) -> None:
+        report("error", text)
+        os._exit(1)  # rerun's flush and disconnect would wait on the dead sink
 
     stop = []
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    os.environ.setdefault("RUST_LOG", "off")
     import rerun  # noqa: F401  (the imports the logger's first calls need, done up front)
 
     import planner.gp  # noqa: F401
@@ -320,35 +350,40 @@ def child_main(inbox, status) -> None:
         os._exit(0)
     if message is None:
         os._exit(0)
+    config = message[1][0]
     try:
-        logger = RerunLogger(*message[1])
+        logger = RerunLogger(*message[1], on_sink_error=give_up)
     except Exception as exc:
-        report("error", f"cannot start the rerun recording ({message[1][0].mode}): "
-                        f"{_one_line(exc)}")
-        raise SystemExit(1) from None
+        give_up(f"cannot start the rerun recording ({config.mode}): {_one_line(exc)}")
     report("ready", "")
     failed = False
+    next_check = time.monotonic() + VIEWER_CHECK_S
+    while not stop:
+        if config.mode == "connect" and time.monotonic() >= next_check:
+            next_check = time.monotonic() + VIEWER_CHECK_S
+            gone = probe_viewer(config.url)
+            if gone is not None:
+                give_up(gone)
+        if not inbox.poll(POLL_S):
+            continue
+        try:
+            message = inbox.recv()
+        except (EOFError, OSError):  # the parent is gone
+            break
+        if message is None:
+            break
+        name, args = message
+        try:
+            if name not in CALLS:
+                raise ValueError(f"not a recorder call: {name!r}")
+            getattr(logger, name)(*args)
+        except Exception as exc:  # report the first, keep the rest of the recording
+            if not failed:
+                report("error", f"rerun recorder: {name}: {_one_line(exc)}")
+                failed = True
     try:
-        while not stop:
-            if not inbox.poll(POLL_S):
-                continue
-            try:
-                message = inbox.recv()
-            except (EOFError, OSError):  # the parent is gone
-                break
-            if message is None:
-                break
-            name, args = message
-            try:
-                if name not in CALLS:
-                    raise ValueError(f"not a recorder call: {name!r}")
-                getattr(logger, name)(*args)
-            except Exception as exc:  # report the first, keep the rest of the recording
-                if not failed:
-                    report("error", f"rerun recorder: {name}: {_one_line(exc)}")
-                    failed = True
-    finally:
         logger.close()
+    except Exception as exc:  # a viewer that stopped taking the recording
+        give_up(f"finishing the rerun recording ({config.mode}): {_one_line(exc)}")
     report("done", "")
     os._exit(0)  # the file is complete: skip the interpreter's slow teardown
-
