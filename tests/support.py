@@ -62,3 +62,44 @@ def sitl_process(*args: str) -> Iterator[int]:
         stopped = stop_vehicle(proc)
         proc.stdout.close()
     assert stopped, "the sitl vehicle ignored SIGTERM (killed)"
+
+
+# `bopomdp` in a child process under resource limits: a file-size cap stands in for a full
+# disk (SIGXFSZ ignored, so a write past it fails with EFBIG as on a full disk, instead of
+# killing the process), an address-space cap for a small machine.
+LIMITED_BOPOMDP = """
+import resource, signal, sys
+file_size, address_space = (int(v) for v in sys.argv[1:3])
+if file_size > 0:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (file_size, file_size))
+if address_space > 0:
+    resource.setrlimit(resource.RLIMIT_AS, (address_space, address_space))
+from flight.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def limited_bopomdp(args: list[str], file_size: int = 0, address_space: int = 0,
+                    timeout: float = 600.0) -> subprocess.CompletedProcess:
+    """Run `bopomdp ARGS` in a child whose files may not grow past `file_size` bytes and
+    whose address space may not pass `address_space` bytes (0: no limit); the limits pass
+    to its own children (the recorder). timeout: a guard against a hang, not a measure."""
+    return subprocess.run([sys.executable, "-c", LIMITED_BOPOMDP, str(file_size),
+                           str(address_space), *args], capture_output=True, text=True,
+                          timeout=timeout, check=False)
+
+
+def small_mission(folder, **keys) -> str:
+    """A mission TOML (iterations 10, depth 1: a quick flight) in `folder`; its path."""
+    path = folder / "small.toml"
+    lines = {"iterations": 10, "depth": 1, **keys}
+    path.write_text("".join(f"{k} = {v!r}\n" for k, v in lines.items()))
+    return str(path)
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -1,0 +1,88 @@
+"""A full disk and a missing viewer cost no more than they must (issue 17): a recording that
+cannot be written or sent costs only itself, a log the disk refuses stops the flight as a
+failsafe with every row written before intact. The disk is filled by a file-size limit
+(RLIMIT_FSIZE) in a child `bopomdp`: a write past it fails with EFBIG, as on a full disk."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import trimesh
+
+from flight.commands.fly import EXIT_FAILSAFE, EXIT_RECORDING_LOST
+from flight.mission.logs import SCREENED_COLUMNS
+from tests.support import free_tcp_port, limited_bopomdp, small_mission
+
+RESULTS = ("summary.json", "reconstruction.ply", "belief.png")
+
+
+def _fly(tmp_path, out: str, *extra: str, steps: int = 3, file_size: int = 0):
+    return limited_bopomdp(["fly", "--link", "kinematic", "--steps", str(steps), "--config",
+                            small_mission(tmp_path), "--out", str(tmp_path / out), *extra],
+                           file_size=file_size)
+
+
+def _one_line(stderr: str) -> str:
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith("bopomdp: error: "), stderr
+    return lines[0]
+
+
+def _results_are_whole(run, steps: int) -> None:
+    """summary.json, reconstruction.ply and belief.png exist and read back, for `steps`."""
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["steps_flown"] == steps
+    mesh = trimesh.load(run / "reconstruction.ply", process=False)
+    assert len(mesh.vertices) == summary["config"]["grid"] ** 2
+    assert (run / "belief.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_full_disk_while_recording_costs_only_the_recording(tmp_path):
+    # 200 kB: more than summary.json (2 kB), the mesh (100 kB) and the picture (90 kB), less
+    # than the recording of three steps (800 kB uncapped).
+    cap = 200_000
+    done = _fly(tmp_path, "run", file_size=cap)
+    assert done.returncode == EXIT_RECORDING_LOST, done.stderr
+    line = _one_line(done.stderr)
+    assert "writing flight.rrd: File too large (EFBIG)" in line  # the OS's error, named
+    assert "summary.json" in line and "kept" in line  # what the folder holds
+    run = tmp_path / "run"
+    _results_are_whole(run, 3)
+    assert (run / "flight.rrd").stat().st_size <= cap
+
+
+def test_a_viewer_that_is_not_there_costs_only_the_recording(tmp_path):
+    port = free_tcp_port()  # nothing listens on it
+    done = _fly(tmp_path, "run", "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy")
+    assert done.returncode == EXIT_RECORDING_LOST, done.stderr
+    line = _one_line(done.stderr)  # no traceback of the recorder's child, no rerun log
+    assert f"127.0.0.1:{port}" in line and "Connection refused (ECONNREFUSED)" in line
+    _results_are_whole(tmp_path / "run", 3)
+
+
+def _rows(path) -> list[list[str]]:
+    with path.open(newline="") as fh:
+        return list(csv.reader(fh))
+
+
+def test_a_full_observation_log_is_a_failsafe_that_keeps_every_row(tmp_path):
+    # The oracle: the same flight with room, whose logs the capped one's must begin with.
+    full = _fly(tmp_path, "full", "--rerun", "off", steps=5)
+    assert full.returncode == 0, full.stderr
+    # 1.6 kB: the header and two steps' readings (about 700 B a step), not the third.
+    done = _fly(tmp_path, "capped", "--rerun", "off", steps=5, file_size=1600)
+    assert done.returncode == EXIT_FAILSAFE, done.stderr
+    line = _one_line(done.stderr)
+    assert "failsafe disk_full" in line and "File too large (EFBIG)" in line
+    assert "landed" in line and "--resume" in line
+    capped = _rows(tmp_path / "capped" / "observations.csv")
+    assert capped[0] == list(SCREENED_COLUMNS)
+    assert all(len(row) == len(SCREENED_COLUMNS) for row in capped)  # no torn row
+    steps = sorted({int(row[0]) for row in capped[1:]})
+    assert steps and steps[-1] < 5  # the flight stopped early ...
+    assert capped == _rows(tmp_path / "full" / "observations.csv")[:len(capped)]  # ... intact
+    # steps.csv holds no step whose readings the log lost.
+    flown = [int(row[0]) for row in _rows(tmp_path / "capped" / "steps.csv")[1:]]
+    assert flown == list(range(len(flown))) and flown[-1] <= steps[-1]
