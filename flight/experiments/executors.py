@@ -41,11 +41,13 @@ from typing import Any, Protocol
 from flight.config import ConfigError, integer, one_of, optional, setting, validate
 from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
+from flight.lifeline import die_with_parent, sigint_ignored, started_from_main_thread
 
 EXECUTORS = ("local", "ray")
 FAIL_ENV = "BOPOMDP_FAIL_TRIAL"
 # One BLAS/OpenMP thread per worker: no oversubscription, identical reductions everywhere.
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+WORKER_STOP_S = 10.0  # what a terminated worker gets to exit
 
 
 class InjectedFailure(RuntimeError):
@@ -147,6 +149,13 @@ def limit_threads() -> None:
     threadpool_limits(limits=1)
 
 
+def init_worker(parent_pid: int, from_main_thread: bool) -> None:
+    """A pool worker's start: die with the driver (flight.lifeline: a SIGKILLed driver
+    leaves no worker behind), one BLAS thread."""
+    die_with_parent(parent_pid, from_main_thread)
+    limit_threads()
+
+
 def execute_task(task: Task) -> Any:
     """Run one task in a worker, with one BLAS thread."""
     limit_threads()
@@ -168,7 +177,8 @@ def warm_worker(config: ExperimentConfig | None) -> int:
 # --- local process pool ------------------------------------------------------------------------
 class LocalExecutor:
     """A spawned process pool on this machine; a broken pool (a worker killed) is rebuilt
-    for the next submission, and the runs in flight come back from `wait` as errors."""
+    for the next submission, and the runs in flight come back from `wait` as errors. Its
+    workers die with this process (init_worker)."""
 
     name = "local"
 
@@ -188,8 +198,10 @@ class LocalExecutor:
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        if exc[0] is not None:
+            self.cancel()
         if self._pool is not None:
-            self._pool.shutdown(wait=exc[0] is None, cancel_futures=True)
+            self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
         for k, v in self._saved_env.items():
             if v is None:
@@ -205,15 +217,19 @@ class LocalExecutor:
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
                                              mp_context=get_context("spawn"),
-                                             initializer=limit_threads)
+                                             initializer=init_worker,
+                                             initargs=(os.getpid(),
+                                                       started_from_main_thread()))
         return self._pool
 
     def submit(self, task: Task) -> Future:
-        try:
-            return self._live_pool().submit(execute_task, task)
-        except BrokenProcessPool:  # broke between the check and the submission
-            self._broken = True
-            return self._live_pool().submit(execute_task, task)
+        # A submission may start a worker: it ignores Ctrl-C from birth (the driver's).
+        with sigint_ignored():
+            try:
+                return self._live_pool().submit(execute_task, task)
+            except BrokenProcessPool:  # broke between the check and the submission
+                self._broken = True
+                return self._live_pool().submit(execute_task, task)
 
     def wait(self, handles: Sequence[Future]) -> list[tuple[Future, Any, BaseException | None]]:
         done, _ = futures_wait(handles, return_when=FIRST_COMPLETED)
@@ -233,9 +249,17 @@ class LocalExecutor:
         return sorted(set(pool.map(warm_worker, [config] * self.workers)))
 
     def cancel(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
+        """Drop the queued runs and stop the running ones: the workers ignore Ctrl-C (the
+        driver's to handle) and would otherwise finish their runs before the pool exits."""
+        if self._pool is None:
+            return
+        pool, self._pool = self._pool, None
+        workers = list((pool._processes or {}).values())  # no public handle (until 3.14)
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in workers:
+            proc.terminate()
+        for proc in workers:
+            proc.join(WORKER_STOP_S)
 
 
 # --- Ray ---------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flight.lifeline import sigint_ignored
 from flight.output.rerun_logger import child_main
 
 MODES = ("file", "spawn", "connect", "off")
@@ -94,7 +95,8 @@ class RecorderProcess:
         main = sys.modules["__main__"]
         sys.modules["__main__"] = types.ModuleType("__main__")
         try:
-            self.proc.start()
+            with sigint_ignored():  # Ctrl-C is the flight's: no traceback from the child
+                self.proc.start()
         finally:
             sys.modules["__main__"] = main
         inbox.close()  # the child holds the only reading end: it sees EOF if we die

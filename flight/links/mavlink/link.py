@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import os
 import queue
 import time
 from collections.abc import Callable
@@ -30,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from flight.lifeline import sigint_ignored
 from flight.links.failsafe import (
     FailsafeConfig,
     Geofence,
@@ -137,9 +139,11 @@ class MavlinkLink:
         self._proc = ctx.Process(target=run_worker, daemon=True, name="mavlink-setpoints",
                                  args=(device, baud, signing_key, self.fence, self.frame,
                                        c.setpoint_rate, c.failsafe.link_loss_s,
-                                       c.failsafe.link_loss_land_s, self._inbox, self._outbox))
+                                       c.failsafe.link_loss_land_s, self._inbox, self._outbox,
+                                       os.getpid()))
         self._say(f"connecting to {spec}")
-        self._proc.start()
+        with sigint_ignored():  # Ctrl-C is the mission's (it holds and lands)
+            self._proc.start()
         self._worker_ready = False
         try:
             # The worker's start-up (a spawned interpreter: seconds on a loaded machine) is

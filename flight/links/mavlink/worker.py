@@ -9,6 +9,8 @@ arrives, the next setpoint or heartbeat is due, or 5 ms pass for the mission's q
    last setpoint; still lost link_loss_land_s later: NAV_LAND, and no more setpoints;
 4. sends the current stream's setpoint at the setpoint rate, refusing (and holding before)
    any outside the geofence, and the ground station's heartbeat at 1 Hz.
+A mission that dies without closing the link (SIGKILL) is seen in step 2 by its pid
+(flight.lifeline): the worker commands NAV_LAND and exits.
 
 Messages, over two multiprocessing queues:
   mission -> worker (inbox): ("send", message name, fields) a MAVLink message to send;
@@ -26,11 +28,13 @@ import math
 import multiprocessing as mp
 import queue
 import select
+import signal
 import time
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from flight.lifeline import parent_gone
 from flight.links.failsafe import Geofence, Watchdog
 from flight.links.mavlink.clock import VehicleClock
 from flight.links.mavlink.setpoints import (
@@ -55,8 +59,10 @@ RECEIVE_BATCH = 500  # messages read per loop at most, so that sending is never 
 
 def run_worker(device: str, baud: int | None, signing_key: bytes | None, fence: Geofence,
                frame: LocalFrame, rate_hz: float, link_loss_s: float, link_loss_land_s: float,
-               inbox: mp.Queue, outbox: mp.Queue) -> None:
-    """The worker process's entry point (see the module docstring)."""
+               inbox: mp.Queue, outbox: mp.Queue, mission_pid: int | None = None) -> None:
+    """The worker process's entry point (see the module docstring). mission_pid: the
+    mission's process; once it is gone the worker lands the vehicle and exits."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the mission's: it lands
     try:
         conn = open_connection(device, baud, GCS_SYSTEM, GCS_COMPONENT, signing_key)
     except Exception as exc:  # socket errors, bad device: reported as one line
@@ -65,7 +71,7 @@ def run_worker(device: str, baud: int | None, signing_key: bytes | None, fence: 
     outbox.put(("ready",))  # the link's timeouts start now, not at the (slow) spawn
     try:
         SetpointWorker(conn, fence, frame, rate_hz, link_loss_s, link_loss_land_s, inbox,
-                       outbox).run()
+                       outbox, mission_pid).run()
     finally:
         conn.close()
 
@@ -75,8 +81,9 @@ class SetpointWorker:
 
     def __init__(self, conn, fence: Geofence, frame: LocalFrame, rate_hz: float,
                  link_loss_s: float, link_loss_land_s: float, inbox: mp.Queue,
-                 outbox: mp.Queue) -> None:
+                 outbox: mp.Queue, mission_pid: int | None = None) -> None:
         self.conn, self.mav = conn, conn.mav
+        self.mission_pid = mission_pid
         self.fence, self.frame = fence, frame
         self.period = 1.0 / rate_hz
         self.link_loss_s, self.link_loss_land_s = link_loss_s, link_loss_land_s
@@ -152,7 +159,13 @@ class SetpointWorker:
 
     # --- 2. the mission's requests ----------------------------------------------------------
     def requests(self, now: float) -> bool:
-        """Handle every queued request; False once asked to close."""
+        """Handle every queued request; False once asked to close, or once the mission's
+        process is gone (a SIGKILL runs no close): then the vehicle is told to land, not
+        left flying the last stream."""
+        if self.mission_pid is not None and parent_gone(self.mission_pid):
+            self.mav.command_long_send(self.target[0], self.target[1],
+                                       mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
+            return False
         while True:
             try:
                 item = self.inbox.get_nowait()

@@ -1,0 +1,87 @@
+"""Child processes that die with their parent, even when the parent is SIGKILLed (it runs no
+clean-up then): an experiment's pool workers, the MAVLink setpoint worker. Linux only, no
+dependency: prctl(2) through ctypes, and the parent's pid.
+
+- `die_with_parent(parent_pid)`, called first thing in a child: the kernel sends the child
+  `signum` when its parent dies (PR_SET_PDEATHSIG), and a watchdog thread checks the parent
+  pid every CHECK_S seconds too, for what PDEATHSIG misses: it fires when the *thread* that
+  started the child exits, so it is only asked for when the parent started the child from
+  its main thread (`from_main_thread`), and it does not exist off Linux.
+- `parent_gone(parent_pid)`: for a child with a loop of its own (the setpoint worker),
+  which must do something first (land the vehicle) rather than be killed.
+- `sigint_ignored()`: children started in it ignore Ctrl-C from birth; the parent handles it.
+
+The rerun recorder needs neither: it reads its parent's pipe, whose end closing is its
+parent's death, and it then finishes its file (flight.output.rerun_logger). The resource
+tracker of multiprocessing exits once every process holding its pipe (the parent and the
+workers) has gone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterator
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+CHECK_S = 0.5  # how often the watchdog looks at the parent pid
+
+
+def parent_gone(parent_pid: int) -> bool:
+    """Whether the process that started this one has exited (this one was re-parented)."""
+    return os.getppid() != parent_pid
+
+
+def _pdeathsig(signum: int) -> None:
+    """Ask the kernel for `signum` when the parent dies (Linux; nothing elsewhere)."""
+    if not sys.platform.startswith("linux"):
+        return
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
+
+
+def _watch(parent_pid: int, signum: int) -> None:
+    while not parent_gone(parent_pid):
+        time.sleep(CHECK_S)
+    os.kill(os.getpid(), signum)
+
+
+def die_with_parent(parent_pid: int, from_main_thread: bool = True,
+                    signum: int = signal.SIGKILL) -> None:
+    """In a child process: receive `signum` (default SIGKILL: nothing to finish) once
+    `parent_pid` has exited. from_main_thread: the parent started this process from its
+    main thread (then PR_SET_PDEATHSIG is safe: see the module docstring)."""
+    if from_main_thread:
+        _pdeathsig(signum)
+    if parent_gone(parent_pid):  # it died before prctl took effect
+        os.kill(os.getpid(), signum)
+    threading.Thread(target=_watch, args=(parent_pid, signum), name="lifeline",
+                     daemon=True).start()
+
+
+def started_from_main_thread() -> bool:
+    """In the parent: whether this thread is the main one (for die_with_parent)."""
+    return threading.current_thread() is threading.main_thread()
+
+
+@contextlib.contextmanager
+def sigint_ignored() -> Iterator[None]:
+    """Start child processes inside this block: they begin with SIGINT ignored (an ignored
+    signal stays ignored across exec, and Python then installs no KeyboardInterrupt handler),
+    so a Ctrl-C at the terminal, which reaches the whole process group, is the parent's
+    alone to handle, even during the children's start-up. Main thread only (elsewhere it
+    does nothing); a Ctrl-C during the block itself (the fork) is lost."""
+    if not started_from_main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -1,0 +1,72 @@
+"""Children die with their parent (issue 17): after a SIGKILL of `bopomdp experiment`'s
+driver or of `bopomdp fly`, which runs no clean-up, no process they started lives on (pool
+workers, multiprocessing's resource tracker, the rerun recorder, the MAVLink setpoint
+worker). Each kill is timed by an event the command prints (its first progress line), and
+the children are waited for by polling /proc."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+from tests.support import alive, descendants, sitl_process, small_mission
+
+# A guard, not a measure: how long the children may take to notice (flight.lifeline checks
+# every 0.5 s) and exit on a machine whose two cores are shared with other test runs.
+GONE_WITHIN_S = 120.0
+
+
+def _start(args: list[str], tmp_path) -> subprocess.Popen:
+    """`bopomdp ARGS` with both streams on pipes (stderr merged into stdout)."""
+    return subprocess.Popen([sys.executable, "-m", "flight.cli", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=tmp_path)
+
+
+def _wait_for_line(proc: subprocess.Popen, prefix: str) -> None:
+    seen = []
+    for line in proc.stdout:
+        seen.append(line)
+        if line.startswith(prefix):
+            return
+    raise AssertionError(f"the command ended before printing {prefix!r}:\n{''.join(seen)}")
+
+
+def _kill_and_check_children(proc: subprocess.Popen, expected: int) -> None:
+    """SIGKILL `proc`; fail unless its `expected` or more children all exit."""
+    children = descendants(proc.pid)
+    assert len(children) >= expected, children
+    proc.kill()
+    proc.wait()
+    proc.stdout.close()
+    deadline = time.monotonic() + GONE_WITHIN_S
+    while any(alive(pid) for pid in children) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    survivors = {pid: open(f"/proc/{pid}/cmdline").read().replace("\0", " ")[:120]
+                 for pid in children if alive(pid)}
+    assert not survivors, f"children outlived their parent: {survivors}"
+
+
+def test_an_experiments_workers_die_with_its_driver(tmp_path):
+    # Enough runs that the driver is still running after the first has finished.
+    proc = _start(["experiment", "--trials", "4", "--steps", "10", "--workers", "2",
+                   "--out", "exp"], tmp_path)
+    _wait_for_line(proc, "experiment: ")  # a run finished: the workers are up
+    _kill_and_check_children(proc, expected=3)  # two workers and the resource tracker
+
+
+def test_a_flights_recorder_dies_with_it(tmp_path):
+    proc = _start(["fly", "--link", "kinematic", "--steps", "200", "--config",
+                   small_mission(tmp_path), "--out", "run"], tmp_path)
+    _wait_for_line(proc, "step   1/")
+    _kill_and_check_children(proc, expected=1)
+
+
+def test_the_mavlink_setpoint_worker_dies_with_its_mission(tmp_path):
+    with sitl_process("--speed", "5", "--start", "0,0") as port:
+        proc = _start(["fly", "--link", f"mavlink://127.0.0.1:{port}", "--steps", "50",
+                       "--config", small_mission(tmp_path, start=[0.0, 0.0, 0.0]),
+                       "--out", "run", "--link-timeout", "5"], tmp_path)
+        _wait_for_line(proc, "step   1/")
+        _kill_and_check_children(proc, expected=2)  # the setpoint worker and the recorder
