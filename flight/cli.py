@@ -17,27 +17,30 @@ from collections.abc import Sequence
 from importlib import metadata
 from typing import NoReturn
 
-from flight.config import ConfigError
-from flight.experiments.config import (
-    BEHAVIOUR_DEFAULTS,
-    DEFAULT_PLANNERS,
-    DEFAULT_TRIALS,
-    EXPERIMENT_DEFAULTS,
-    EXPERIMENT_LINKS,
-)
-from flight.experiments.executors import EXECUTORS
-from flight.links.protocol import LinkError
-from flight.mission.config import HYPER_MODES, LEARNING_FLAGS
-from flight.mission.config import MissionConfig as M
-from flight.output.recorder import MODES
-from flight.output.run_folder import release_all
-from planner.hyper import MEAN_MODELS
-from planner.kernels import KERNELS
-from planner.planners import PLANNERS
-from planner.reward import REWARD_UNITS, SIGMA_READINGS
-from twin.faults import describe_faults
-from twin.models.terrain_gen import GENERATORS
-from twin.sitl.link_faults import RANGE_FAULTS
+from flight.interrupt import EXIT_INTERRUPTED, INTERRUPTED, quiet_interrupt
+
+with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their traceback
+    from flight.config import ConfigError
+    from flight.experiments.config import (
+        BEHAVIOUR_DEFAULTS,
+        DEFAULT_PLANNERS,
+        DEFAULT_TRIALS,
+        EXPERIMENT_DEFAULTS,
+        EXPERIMENT_LINKS,
+    )
+    from flight.experiments.executors import EXECUTORS
+    from flight.links.protocol import LinkError
+    from flight.mission.config import HYPER_MODES, LEARNING_FLAGS
+    from flight.mission.config import MissionConfig as M
+    from flight.output.recorder import MODES
+    from flight.output.run_folder import release_all
+    from planner.hyper import MEAN_MODELS
+    from planner.kernels import KERNELS
+    from planner.planners import PLANNERS
+    from planner.reward import REWARD_UNITS, SIGMA_READINGS
+    from twin.faults import describe_faults
+    from twin.models.terrain_gen import GENERATORS
+    from twin.sitl.link_faults import RANGE_FAULTS
 
 PROG = "bopomdp"
 EXIT_USAGE = 2
@@ -356,8 +359,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"this machine)", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+        print(INTERRUPTED, file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         release_all()  # the run folders' writer locks end with the command
 

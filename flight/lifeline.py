@@ -9,7 +9,7 @@ dependency: prctl(2) through ctypes, and the parent's pid.
   its main thread (`from_main_thread`), and it does not exist off Linux.
 - `parent_gone(parent_pid)`: for a child with a loop of its own (the setpoint worker),
   which must do something first (land the vehicle) rather than be killed.
-- `sigint_ignored()`: children started in it ignore Ctrl-C from birth; the parent handles it.
+- `sigint_ignored()`: children started in it ignore Ctrl-C; the parent handles it.
 
 The rerun recorder needs neither: it reads its parent's pipe, whose end closing is its
 parent's death, and it then finishes its file (flight.output.rerun_logger). The resource
@@ -72,11 +72,13 @@ def started_from_main_thread() -> bool:
 
 @contextlib.contextmanager
 def sigint_ignored() -> Iterator[None]:
-    """Start child processes inside this block: they begin with SIGINT ignored (an ignored
-    signal stays ignored across exec, and Python then installs no KeyboardInterrupt handler),
-    so a Ctrl-C at the terminal, which reaches the whole process group, is the parent's
-    alone to handle, even during the children's start-up. Main thread only (elsewhere it
-    does nothing); a Ctrl-C during the block itself (the fork) is lost."""
+    """Start child processes inside this block: they begin with SIGINT ignored (a
+    disposition exec keeps, and Python then installs no KeyboardInterrupt handler), so that
+    a Ctrl-C at the terminal, which reaches the whole process group, is the parent's alone
+    to handle, even during the children's start-up. The parent ignores SIGINT for the
+    block's length too (a process start: milliseconds), so keep it to the start alone; a
+    signal mask cannot hold the Ctrl-C instead, since starting a process clears it.
+    Main thread only (signal.signal's rule); elsewhere the block does nothing."""
     if not started_from_main_thread():
         yield
         return

@@ -28,6 +28,7 @@ reaches local and Ray workers alike.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -222,9 +223,14 @@ class LocalExecutor:
                                                        started_from_main_thread()))
         return self._pool
 
+    def _starts_a_worker(self) -> bool:
+        """Whether the next submission starts a process (a new pool, or one not full yet):
+        only those are made with Ctrl-C ignored (flight.lifeline.sigint_ignored)."""
+        pool = self._pool
+        return pool is None or self._broken or len(pool._processes or {}) < self.workers
+
     def submit(self, task: Task) -> Future:
-        # A submission may start a worker: it ignores Ctrl-C from birth (the driver's).
-        with sigint_ignored():
+        with sigint_ignored() if self._starts_a_worker() else contextlib.nullcontext():
             try:
                 return self._live_pool().submit(execute_task, task)
             except BrokenProcessPool:  # broke between the check and the submission

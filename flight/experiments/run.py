@@ -169,7 +169,8 @@ def run_plan(plan: RunPlan, out: str | Path | None, options: RunOptions | None =
         try:
             records, workers = execute(plan, options, log, progress, executor=executor)
         except KeyboardInterrupt:
-            sys.stderr.write(f"\nexperiment: interrupted; every finished run is saved in "
+            open_bar = "\n" if sys.stderr.isatty() else ""  # end the progress bar's line
+            sys.stderr.write(f"{open_bar}experiment: interrupted; every finished run is saved in "
                              f"{out} (continue with: bopomdp experiment --resume {out})\n")
             raise
         wall = time.perf_counter() - t0

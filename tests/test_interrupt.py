@@ -1,0 +1,101 @@
+"""Ctrl-C at any moment (issue 17): at most two lines, exit status 130, what was written
+kept, no child left. The SIGINT goes to the command's whole process group, as a terminal's
+Ctrl-C does (its children get it too), at moments chosen by events: the command's children
+appearing in /proc (worker start-up), its first progress line (mid-flight, mid-experiment)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+from flight.interrupt import EXIT_INTERRUPTED, INTERRUPTED
+from tests.support import alive, descendants, small_mission
+
+GUARD_S = 300.0  # against a hang only: the machine's two cores are shared
+PROGRESS = re.compile(r"(step +\d+/\d+: |experiment: \d+/\d+ runs)")
+
+
+def _start(args: list[str], cwd) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "flight.cli", *args], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)  # its own group, as under a terminal
+
+
+def _after_children(proc: subprocess.Popen, count: int) -> set[int]:
+    """Wait until `proc` has started `count` processes (polling /proc); their pids."""
+    deadline = time.monotonic() + GUARD_S
+    while len(descendants(proc.pid)) < count:
+        assert proc.poll() is None and time.monotonic() < deadline, "no children started"
+        time.sleep(0.01)
+    return descendants(proc.pid)
+
+
+def _after_line(proc: subprocess.Popen, prefix: str) -> set[int]:
+    """Wait for the first output line starting with `prefix`; the children then."""
+    for line in proc.stdout:
+        if line.startswith(prefix):
+            return descendants(proc.pid)
+    raise AssertionError(f"the command ended before printing {prefix!r}")
+
+
+def _interrupt(proc: subprocess.Popen, children: set[int]) -> list[str]:
+    """Ctrl-C the group; check the exit and that no child lives on; the lines printed."""
+    os.killpg(proc.pid, signal.SIGINT)
+    rest, _ = proc.communicate(timeout=GUARD_S)
+    lines = [line for line in rest.splitlines()
+             if line.strip() and not PROGRESS.match(line)]  # progress still in the pipe
+    assert proc.returncode == EXIT_INTERRUPTED, rest
+    assert "Traceback" not in rest and "KeyboardInterrupt" not in rest, rest
+    assert 1 <= len(lines) <= 2 and lines[-1] == INTERRUPTED, rest
+    deadline = time.monotonic() + GUARD_S
+    while any(alive(pid) for pid in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(pid) for pid in children), "children outlived the Ctrl-C"
+    return lines
+
+
+def test_ctrl_c_while_a_flights_recorder_starts(tmp_path):
+    proc = _start(["fly", "--link", "kinematic", "--steps", "3", "--config",
+                   small_mission(tmp_path), "--out", "run"], tmp_path)
+    _interrupt(proc, _after_children(proc, 1))
+    _whole_rows(tmp_path / "run" / "observations.csv")  # the flight may have begun meanwhile
+
+
+def _whole_rows(path) -> list[dict]:
+    """observations.csv's rows, every one whole (none if the file is not there)."""
+    if not path.exists():
+        return []
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert all(None not in r.values() for r in rows), "a torn row"
+    return rows
+
+
+def test_ctrl_c_mid_flight_keeps_the_steps_flown(tmp_path):
+    proc = _start(["fly", "--link", "kinematic", "--steps", "200", "--config",
+                   small_mission(tmp_path), "--out", "run"], tmp_path)
+    _interrupt(proc, _after_line(proc, "step   1/"))
+    rows = _whole_rows(tmp_path / "run" / "observations.csv")
+    assert "1" in {r["step"] for r in rows}  # step 1 finished before the Ctrl-C: kept
+
+
+def test_ctrl_c_while_an_experiments_workers_start(tmp_path):
+    proc = _start(["experiment", "--trials", "4", "--steps", "10", "--workers", "2",
+                   "--out", "exp"], tmp_path)
+    _interrupt(proc, _after_children(proc, 3))  # two workers and the resource tracker
+
+
+def test_ctrl_c_mid_experiment_keeps_the_finished_runs(tmp_path):
+    proc = _start(["experiment", "--trials", "4", "--steps", "10", "--workers", "2",
+                   "--out", "exp"], tmp_path)
+    lines = _interrupt(proc, _after_line(proc, "experiment: 1/"))
+    assert "--resume exp" in lines[0]
+    records = [json.loads(line) for line in
+               (tmp_path / "exp" / "results" / "trials.jsonl").read_text().splitlines()]
+    assert records and all("planner" in r for r in records)
