@@ -29,6 +29,7 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
         EXPERIMENT_LINKS,
     )
     from flight.experiments.executors import EXECUTORS
+    from flight.limits import describe_limits
     from flight.links.protocol import LinkError
     from flight.mission.config import HYPER_MODES, LEARNING_FLAGS
     from flight.mission.config import MissionConfig as M
@@ -46,6 +47,8 @@ PROG = "bopomdp"
 EXIT_USAGE = 2
 COMMANDS = ("fly", "experiment", "sitl", "faults", "view")
 TERRAINS = ", ".join(GENERATORS)
+LIMITS_HELP = (f"Limits (flight.limits; past one, a one-line refusal before anything is "
+               f"allocated): {describe_limits()}.")
 
 
 class UsageError(ConfigError):
@@ -129,7 +132,8 @@ def _fly_parser(sub) -> None:
         description="Fly one mapping mission (plan a spline with the planner, fly it, "
                     "measure the ground, update the GP belief) and write a run folder: "
                     "observations.csv, steps.csv, run.json, summary.json, "
-                    "reconstruction.ply, belief.png, flight.rrd (docs/formats.md).")
+                    "reconstruction.ply, belief.png, flight.rrd (docs/formats.md).",
+        epilog=LIMITS_HELP)
     _mission_flags(fly, {})
     fly.add_argument("--planner", default=None,
                      help=f"{', '.join(PLANNERS)} (default {M.planner}; exhaustive: every "
@@ -174,7 +178,8 @@ def _experiment_parser(sub) -> None:
         description="Trials x planners on the paper's ideal point robot, on a local process "
                     "pool or Ray; writes trials.csv, trial_metrics.csv, summary.json, "
                     "table1.md and accumulated_reward.png (docs/formats.md). Crash-safe: "
-                    "--resume continues an interrupted run to the same files.")
+                    "--resume continues an interrupted run to the same files.",
+        epilog=LIMITS_HELP)
     e = EXPERIMENT_DEFAULTS
     _mission_flags(exp, e)
     exp.add_argument("--planners", default=None, metavar="A,B,...",

@@ -23,15 +23,21 @@ PRIVATE_ALLOWED = {("os", "_exit")}
 LAYERS = {"planner": set(), "vehicle": {"planner"}, "twin": {"planner", "vehicle"},
           "flight": {"planner", "vehicle", "twin"}}
 # Within flight: who may import whom (links are the bottom; cli the top).
-FLIGHT_LAYERS = {
+# config, limits, lifeline and interrupt are the base layer: they import no other part of
+# flight, and every part may use them (BASE is added to each below).
+BASE = {"config", "limits", "lifeline", "interrupt"}
+FLIGHT_LAYERS = {name: deps | BASE for name, deps in {
     "config": set(),
-    "links": {"links", "config"},
-    "output": {"output", "config"},
-    "mission": {"mission", "links", "output", "config"},
-    "experiments": {"experiments", "mission", "links", "output", "config"},
-    "commands": {"commands", "experiments", "mission", "links", "output", "config"},
-    "cli": {"commands", "experiments", "mission", "links", "output", "config"},
-}
+    "limits": set(),
+    "lifeline": set(),
+    "interrupt": set(),
+    "links": {"links"},
+    "output": {"output"},
+    "mission": {"mission", "links", "output"},
+    "experiments": {"experiments", "mission", "links", "output"},
+    "commands": {"commands", "experiments", "mission", "links", "output"},
+    "cli": {"commands", "experiments", "mission", "links", "output"},
+}.items()}
 
 
 def module_name(path: Path) -> str:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flight.config import ConfigError
+from flight.config import ConfigError, integer
 from flight.experiments.campaign import (
     COLUMNS,
     default_cases,
@@ -23,6 +23,7 @@ from flight.experiments.campaign import (
     tabulate,
     write_doc,
 )
+from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.output.durable import write_atomic
 from flight.output.run_folder import open_folder
 from twin.faults import parse_fault
@@ -30,9 +31,10 @@ from twin.faults import parse_fault
 
 def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
     """Run the campaign; returns the exit status."""
-    for name in ("seeds", "steps", "iterations", "depth", "workers"):
-        if getattr(args, name) < 1:
-            raise ConfigError(f"--{name} must be a positive integer, got {getattr(args, name)}")
+    limits = {"seeds": MAX_TRIALS, "steps": MAX_STEPS, "iterations": MAX_ITERATIONS,
+              "depth": MAX_DEPTH, "workers": MAX_WORKERS}
+    for name, high in limits.items():
+        integer(1, high=high).check(f"--{name}", getattr(args, name))
     if not (math.isfinite(args.clearance) and args.clearance >= 0):
         raise ConfigError(f"--clearance must be >= 0 m, got {args.clearance}")
     cases = (tuple(parse_fault(f) for f in args.fault) if args.fault else default_cases())

@@ -48,6 +48,7 @@ from flight.config import (
     text,
     validate,
 )
+from flight.limits import MAX_DEPTH, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.mission.config import HYPER_MODES, TERRAIN_SIZE, MissionConfig, parse_terrain_size
 from planner.planners import PLANNERS
 from planner.reward import SIGMA_READINGS
@@ -85,8 +86,8 @@ class ExperimentConfig:
 
     mission: MissionConfig = setting(None, MISSION)
     planners: tuple[str, ...] = setting(DEFAULT_PLANNERS, PLANNER_NAMES)
-    trials: int = setting(DEFAULT_TRIALS, integer(1))
-    workers: int | None = setting(None, optional(integer(1)))
+    trials: int = setting(DEFAULT_TRIALS, integer(1, high=MAX_TRIALS))
+    workers: int | None = setting(None, optional(integer(1, high=MAX_WORKERS)))
     pit_radius: float | None = setting(None, optional(number(0, strict=True)))
     link: str = setting("kinematic", one_of(EXPERIMENT_LINKS))
 
@@ -155,7 +156,8 @@ class SweepSpec:
 
     terrains: tuple[str, ...] = required(items(text("a name or a file"), "names"))
     kappas: tuple[float, ...] = required(items(number(0), "non-negative numbers"))
-    depths: tuple[int, ...] = required(items(integer(1), "positive integers"))
+    depths: tuple[int, ...] = required(items(integer(1, high=MAX_DEPTH),
+                                             f"integers from 1 to {MAX_DEPTH}"))
     planners: tuple[str, ...] = required(PLANNER_NAMES)
     sigmas: tuple[str, ...] = setting(("std",), items(one_of(SIGMA_READINGS), "sigmas"))
     sizes: tuple[tuple[float, float], ...] | None = setting(
@@ -164,8 +166,8 @@ class SweepSpec:
         None, optional(items(number(0, strict=True), "positive height scales")))
     hypers: tuple[str, ...] | None = setting(None, optional(items(one_of(HYPER_MODES),
                                                                   "hyper modes")))
-    trials: int = setting(DEFAULT_TRIALS, integer(1))
-    steps: int = setting(50, integer(1))
+    trials: int = setting(DEFAULT_TRIALS, integer(1, high=MAX_TRIALS))
+    steps: int = setting(50, integer(1, high=MAX_STEPS))
     seed: int = setting(0, integer(0))
     link: str = setting("kinematic", one_of(EXPERIMENT_LINKS))
     mission: tuple[tuple[str, Any], ...] = field(default=())

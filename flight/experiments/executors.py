@@ -36,13 +36,14 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor
 from concurrent.futures import wait as futures_wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
-from multiprocessing import get_context
+from multiprocessing import active_children, get_context
 from typing import Any, Protocol
 
 from flight.config import ConfigError, integer, one_of, optional, setting, validate
 from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
 from flight.lifeline import die_with_parent, sigint_ignored, started_from_main_thread
+from flight.limits import MAX_RETRIES, MAX_WORKERS
 
 EXECUTORS = ("local", "ray")
 FAIL_ENV = "BOPOMDP_FAIL_TRIAL"
@@ -69,8 +70,8 @@ class RunOptions:
 
     executor: str = setting("local", one_of(EXECUTORS, "executor"))
     address: str | None = None
-    workers: int | None = setting(None, optional(integer(1)))
-    retries: int = setting(2, integer(0))
+    workers: int | None = setting(None, optional(integer(1, high=MAX_WORKERS)))
+    retries: int = setting(2, integer(0, high=MAX_RETRIES))
 
     def __post_init__(self) -> None:
         validate(self)
@@ -190,6 +191,7 @@ class LocalExecutor:
         self.capacity: int | None = self.workers
         self._pool: ProcessPoolExecutor | None = None
         self._broken = False  # a worker died: the pool fails every job, make a new one
+        self._workers: set = set()  # the pool's worker processes (multiprocessing.Process)
         self._saved_env: dict[str, str | None] = {}
 
     def __enter__(self) -> LocalExecutor:
@@ -214,6 +216,7 @@ class LocalExecutor:
         if self._pool is not None and self._broken:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
+            self._workers = {p for p in self._workers if p.is_alive()}
         self._broken = False
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
@@ -223,19 +226,21 @@ class LocalExecutor:
                                                        started_from_main_thread()))
         return self._pool
 
-    def _starts_a_worker(self) -> bool:
-        """Whether the next submission starts a process (a new pool, or one not full yet):
-        only those are made with Ctrl-C ignored (flight.lifeline.sigint_ignored)."""
-        pool = self._pool
-        return pool is None or self._broken or len(pool._processes or {}) < self.workers
-
     def submit(self, task: Task) -> Future:
-        with sigint_ignored() if self._starts_a_worker() else contextlib.nullcontext():
+        # A submission may start a worker (the pool starts them as the first `workers` jobs
+        # come): those are made with Ctrl-C ignored (flight.lifeline.sigint_ignored), and
+        # the processes they start are kept, for cancel().
+        starts = self._pool is None or self._broken or len(self._workers) < self.workers
+        before = set(active_children()) if starts else set()
+        with sigint_ignored() if starts else contextlib.nullcontext():
             try:
                 return self._live_pool().submit(execute_task, task)
             except BrokenProcessPool:  # broke between the check and the submission
                 self._broken = True
                 return self._live_pool().submit(execute_task, task)
+            finally:
+                if starts:
+                    self._workers |= set(active_children()) - before
 
     def wait(self, handles: Sequence[Future]) -> list[tuple[Future, Any, BaseException | None]]:
         done, _ = futures_wait(handles, return_when=FIRST_COMPLETED)
@@ -260,7 +265,7 @@ class LocalExecutor:
         if self._pool is None:
             return
         pool, self._pool = self._pool, None
-        workers = list((pool._processes or {}).values())  # no public handle (until 3.14)
+        workers, self._workers = self._workers, set()
         pool.shutdown(wait=False, cancel_futures=True)
         for proc in workers:
             proc.terminate()

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from flight.limits import MAX_ACTION_S
 from flight.links.protocol import FlightInfo, LinkError, PoseTrace, RangeSamples, TwinTruth
 from flight.links.protocol import ground_points as ground_points_of
 from planner.actions import Action, Pose
@@ -105,6 +106,10 @@ class TwinLink:
         phys = np.round(t_samples / self.sim.dt).astype(int)
         ticks, offsets = phys // self.nstep, phys % self.nstep
         n_ticks = int(ticks.max()) + 1
+        if n_ticks * self.dt > MAX_ACTION_S:  # a sharp bend slows it past the config's check
+            raise LinkError(f"an action of {action.length:g} m would last "
+                            f"{n_ticks * self.dt:,.0f} s at {speed:.3g} m/s, more than the "
+                            f"limit of {MAX_ACTION_S:g} s (flight.limits)")
         ref = ref_gen.sample(np.arange(n_ticks) * self.dt)
         with q.timed():
             flown = q.fly_reference(ref, ticks, offsets)

@@ -24,6 +24,15 @@ from flight.config import (
     validate,
     vector,
 )
+from flight.limits import (
+    MAX_ACTION_S,
+    MAX_DEPTH,
+    MAX_GRID,
+    MAX_ITERATIONS,
+    MAX_READINGS,
+    MAX_SAMPLES,
+    MAX_STEPS,
+)
 from planner.hyper import MEAN_MODELS
 from planner.kernels import KERNELS
 from planner.planners import PLANNERS
@@ -99,14 +108,14 @@ class MissionConfig:
     terrain: str = setting("hills", text("a name or a file path"))
     terrain_size: tuple[float, float] | None = setting(None, TERRAIN_SIZE)
     planner: str = setting("bopomdp", one_of(lambda: PLANNERS, "planner"))
-    steps: int = setting(25, integer(1))
+    steps: int = setting(25, integer(1, high=MAX_STEPS))
     altitude: float = setting(3.0, number())
     action_length: float = setting(1.0, number(0, strict=True))
-    samples: int = setting(8, integer(1))
+    samples: int = setting(8, integer(1, high=MAX_SAMPLES))
     margin: float = setting(0.1, number(0))
     kappa: float = setting(10.0, number(0))
-    depth: int = setting(3, integer(1))
-    iterations: int = setting(300, integer(1))
+    depth: int = setting(3, integer(1, high=MAX_DEPTH))
+    iterations: int = setting(300, integer(1, high=MAX_ITERATIONS))
     sigma: str = setting("std", one_of(SIGMA_READINGS))
     reward_units: str = setting("paper", one_of(REWARD_UNITS))
     kernel: str = setting("rbf", one_of(lambda: KERNELS, "kernel"))
@@ -123,13 +132,14 @@ class MissionConfig:
     noise_var_bounds: tuple[float, float] = setting((1e-6, 1.0), BOUNDS)
     terrain_scale: float = setting(1.0, number(0, strict=True))
     speed: float = setting(1.0, number(MIN_SPEED, what=f"a speed of at least {MIN_SPEED} m/s"))
-    grid: int = setting(50, integer(2))
+    grid: int = setting(50, integer(2, high=MAX_GRID))
     seed: int = setting(0, integer(0))
     start: tuple[float, float, float] | None = setting(None, START)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "terrain_size", parse_terrain_size(self.terrain_size))
         validate(self)
+        self._check_limits()
         if self.hyper == "learned":
             for key, median in (("variance_bounds", self.kernel_variance),
                                 ("lengthscale_bounds", self.lengthscale),
@@ -138,6 +148,18 @@ class MissionConfig:
                 if not low <= median <= high:
                     raise ConfigError(f"{key} ({low:g}, {high:g}) must hold the prior "
                                       f"median {median:g}")
+
+    def _check_limits(self) -> None:
+        """ConfigError for sizes past flight.limits that no single key shows."""
+        if self.steps * self.samples > MAX_READINGS:
+            raise ConfigError(f"steps x samples = {self.steps} x {self.samples} readings is "
+                              f"more than the belief's limit of {MAX_READINGS:,} "
+                              f"(flight.limits): fly fewer steps or samples")
+        if self.action_length / self.speed > MAX_ACTION_S:
+            raise ConfigError(f"an action of {self.action_length:g} m at {self.speed:g} m/s "
+                              f"lasts {self.action_length / self.speed:,.0f} s, more than "
+                              f"the limit of {MAX_ACTION_S:g} s (flight.limits): raise speed "
+                              f"or shorten action_length")
 
     @property
     def gp_noise_var(self) -> float:

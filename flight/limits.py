@@ -1,0 +1,44 @@
+"""Every size a user's input sets, checked against a stated limit before anything is
+allocated, so that an absurd input is a one-line refusal and not a MemoryError, a killed
+process or an hour of swapping. The limits live here (the terrain's grid in twin, which
+may not import flight), are shown by `bopomdp fly --help` and README (Limits), and each is
+checked where its input is validated: MissionConfig, ExperimentConfig, RunOptions, the
+campaign's flags, the twin link.
+
+Each bound is far above any use (the paper flies 3-deep trees, 8 readings an action, tens
+of steps) and far below what would exhaust a laptop.
+"""
+
+from __future__ import annotations
+
+from twin.models.terrain_gen import MAX_TERRAIN_NODES
+
+# The belief is an exact GP: its factor is n x n doubles for n readings (steps x samples),
+# allocated in doublings, so 8192 readings hold 512 MiB.
+MAX_READINGS = 8_192
+MAX_STEPS = MAX_READINGS  # actions a flight (at least one reading each)
+MAX_SAMPLES = 1_000  # readings per action
+MAX_DEPTH = 10  # MCTS look-ahead: a rollout's fantasy belief grows by depth x samples
+MAX_ITERATIONS = 100_000  # MCTS iterations a decision: one tree node each
+MAX_GRID = 500  # evaluation grid points a side: the final posterior is grid^2 x readings
+# The twin's reference for one action is sampled at the control rate (500 Hz): an action of
+# action_length m at speed m/s lasts action_length / speed s (more in sharp bends).
+MAX_ACTION_S = 600.0
+MAX_TRIALS = 10_000  # trials (or campaign seeds) per planner: one job each, held in memory
+MAX_WORKERS = 256  # worker processes of an experiment or campaign
+MAX_RETRIES = 100  # further attempts of a failing run
+
+LIMITS = (
+    ("readings a flight (steps x samples)", MAX_READINGS),
+    ("steps", MAX_STEPS), ("samples an action", MAX_SAMPLES), ("depth", MAX_DEPTH),
+    ("iterations", MAX_ITERATIONS), ("grid points a side", MAX_GRID),
+    ("seconds an action (action_length / speed)", MAX_ACTION_S),
+    ("terrain nodes (area / resolution^2, height maps, meshes)", MAX_TERRAIN_NODES),
+    ("trials or seeds", MAX_TRIALS), ("workers", MAX_WORKERS), ("retries", MAX_RETRIES),
+)
+
+
+def describe_limits() -> str:
+    """The limits in one line of text, for --help."""
+    return "; ".join(f"{name} <= {value:,}" if isinstance(value, int)
+                     else f"{name} <= {value:g}" for name, value in LIMITS)
