@@ -4,8 +4,9 @@ Bad input (an unknown planner or terrain, a non-positive count, an unwritable or
 folder, malformed TOML, an unknown config key, a flight altitude below the terrain, NaN
 heights, an unreachable vehicle) prints one line `bopomdp: error: ...` on stderr and exits
 with status 2, never a traceback; BOPOMDP_DEBUG=1 shows the traceback instead. A failsafe
-that stopped a flight exits with status 3, an experiment with runs that failed after their
-retries with status 1.
+that stopped a flight (a full disk among them) exits with status 3, an experiment with runs
+that failed after their retries, or a flight whose recording alone failed, with status 1,
+a Ctrl-C at any moment with one line and status 130 (flight.interrupt).
 """
 
 from __future__ import annotations

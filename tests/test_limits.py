@@ -1,0 +1,85 @@
+"""Bounded resources (issue 17): every size a user's input sets is refused in one line past
+its limit (flight.limits), before anything is allocated; and under a small address space
+(RLIMIT_AS, a child `bopomdp`) an absurd input is that same line, not a MemoryError
+traceback nor a killed process, while a size within the limits that does not fit the
+machine is the one-line out-of-memory error."""
+
+from __future__ import annotations
+
+import pytest
+
+from flight.cli import main
+from flight.limits import (
+    LIMITS,
+    MAX_ACTION_S,
+    MAX_DEPTH,
+    MAX_GRID,
+    MAX_ITERATIONS,
+    MAX_READINGS,
+    MAX_STEPS,
+    MAX_TRIALS,
+    MAX_WORKERS,
+)
+from tests.support import limited_bopomdp
+
+FLY = ["fly", "--link", "kinematic", "--rerun", "off"]
+# Past the limit by one: the bound itself is what is checked, not a far-off value.
+REFUSED = [
+    (FLY + ["--steps", str(MAX_STEPS + 1)], {}, "steps must be an integer from 1 to"),
+    (FLY + ["--depth", str(MAX_DEPTH + 1)], {}, "depth must be an integer from 1 to"),
+    (FLY + ["--steps", str(MAX_READINGS // 8 + 1)], {}, "readings is more than"),
+    (FLY, {"iterations": MAX_ITERATIONS + 1}, "iterations must be an integer from 1 to"),
+    (FLY, {"grid": MAX_GRID + 1}, "grid must be an integer from 2 to"),
+    (FLY, {"samples": 2, "steps": MAX_READINGS // 2 + 1}, "readings is more than"),
+    (FLY, {"speed": 0.05, "action_length": MAX_ACTION_S * 0.05 + 0.5}, "more than the limit"),
+    (FLY + ["--terrain-size", "100000x100000"], {}, "more than 25,000,000 nodes"),
+    (["experiment", "--trials", str(MAX_TRIALS + 1)], {}, "trials must be an integer"),
+    (["experiment", "--workers", str(MAX_WORKERS + 1)], {}, "workers must be an integer"),
+    (["faults", "--seeds", str(MAX_TRIALS + 1)], {}, "--seeds must be an integer"),
+]
+
+
+def _args(tmp_path, argv: list[str], keys: dict) -> list[str]:
+    argv = [*argv, "--out", str(tmp_path / "out")]
+    if keys:
+        path = tmp_path / "limits.toml"
+        path.write_text("".join(f"{k} = {v!r}\n" for k, v in keys.items()))
+        argv += ["--config", str(path)]
+    return argv
+
+
+@pytest.mark.parametrize(("argv", "keys", "message"), REFUSED)
+def test_a_size_past_its_limit_is_one_line(tmp_path, capsys, argv, keys, message):
+    assert main(_args(tmp_path, argv, keys)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("bopomdp: error: ") and message in err
+    assert not (tmp_path / "out").exists()  # refused before the run folder
+
+
+def test_the_limits_are_in_the_help(capsys):
+    for command in ("fly", "experiment"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert all(f"{name} <=" in text for name, _ in LIMITS), command
+
+
+# 1 GiB of address space: the command's imports fit in half of it (measured), a
+# 25-million-node terrain's arrays (200 MB each, several of them) do not.
+SMALL_MACHINE = 1 << 30
+
+
+def test_an_absurd_input_on_a_small_machine_is_refused_in_one_line(tmp_path):
+    for argv, keys, message in (REFUSED[0], REFUSED[6], REFUSED[7]):
+        done = limited_bopomdp(_args(tmp_path, argv, keys), address_space=SMALL_MACHINE)
+        assert done.returncode == 2, done.stderr  # not killed (negative), not a traceback
+        assert done.stderr.count("\n") == 1 and message in done.stderr, done.stderr
+
+
+def test_a_terrain_within_the_limits_too_large_for_the_machine_is_one_line(tmp_path):
+    # 499 x 499 m at 0.1 m: 24.9 million nodes, under MAX_TERRAIN_NODES.
+    done = limited_bopomdp(_args(tmp_path, FLY + ["--terrain-size", "499x499", "--steps",
+                                                  "1"], {}), address_space=SMALL_MACHINE)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr == ("bopomdp: error: out of memory (a terrain, an area or a flight "
+                           "too large for this machine)\n")
