@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import csv
 import json
+import subprocess
+import sys
 
 import trimesh
 
 from flight.commands.fly import EXIT_FAILSAFE, EXIT_RECORDING_LOST
 from flight.mission.logs import SCREENED_COLUMNS
-from tests.support import free_tcp_port, limited_bopomdp, small_mission
+from flight.output.recorder import viewer_executable
+from tests.support import free_tcp_port, limited_bopomdp, sitl_process, small_mission
 
 RESULTS = ("summary.json", "reconstruction.ply", "belief.png")
 
@@ -62,6 +65,33 @@ def test_a_viewer_that_is_not_there_costs_only_the_recording(tmp_path):
     _results_are_whole(tmp_path / "run", 3)
 
 
+def test_a_viewer_that_dies_mid_flight_costs_only_the_recording(tmp_path):
+    # A real rerun gRPC server (the viewer's, headless), killed once the flight is under way.
+    port = free_tcp_port()
+    viewer = subprocess.Popen([str(viewer_executable()), "--serve-grpc", "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in viewer.stderr:
+            if "Listening for gRPC connections" in line:
+                break
+        fly = subprocess.Popen([sys.executable, "-m", "flight.cli", "fly", "--link",
+                                "kinematic", "--steps", "40", "--config",
+                                small_mission(tmp_path), "--out", str(tmp_path / "run"),
+                                "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for line in fly.stdout:
+            if line.startswith("step   1/"):
+                break
+    finally:
+        viewer.kill()
+        viewer.communicate()
+    _, err = fly.communicate(timeout=600)
+    assert fly.returncode == EXIT_RECORDING_LOST, err
+    line = _one_line(err)
+    assert f"127.0.0.1:{port}" in line and "kept" in line
+    _results_are_whole(tmp_path / "run", 40)
+
+
 def _rows(path) -> list[list[str]]:
     with path.open(newline="") as fh:
         return list(csv.reader(fh))
@@ -86,3 +116,20 @@ def test_a_full_observation_log_is_a_failsafe_that_keeps_every_row(tmp_path):
     # steps.csv holds no step whose readings the log lost.
     flown = [int(row[0]) for row in _rows(tmp_path / "capped" / "steps.csv")[1:]]
     assert flown == list(range(len(flown))) and flown[-1] <= steps[-1]
+
+
+def test_a_full_log_on_mavlink_holds_then_lands_the_vehicle(tmp_path):
+    stats = tmp_path / "sitl.json"
+    with sitl_process("--speed", "5", "--start", "0,0", "--stats", str(stats)) as port:
+        done = limited_bopomdp(["fly", "--link", f"mavlink://127.0.0.1:{port}", "--steps", "8",
+                                "--config", small_mission(tmp_path, start=[0.0, 0.0, 0.0]),
+                                "--rerun", "off", "--quiet", "--link-timeout", "5", "--out",
+                                str(tmp_path / "run")], file_size=1600)
+    assert done.returncode == EXIT_FAILSAFE, done.stderr
+    line = _one_line(done.stderr)
+    assert "failsafe disk_full" in line and "landed" in line
+    capped = _rows(tmp_path / "run" / "observations.csv")
+    assert all(len(row) == len(SCREENED_COLUMNS) for row in capped)
+    assert {int(row[0]) for row in capped[1:]} < set(range(1, 9))  # stopped early
+    # The vehicle was told to land (MAV_CMD_NAV_LAND, 21), the failsafes' own path.
+    assert any(c[1] == 21 for c in json.loads(stats.read_text())["command_log"])

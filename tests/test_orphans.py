@@ -6,6 +6,7 @@ the children are waited for by polling /proc."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -63,10 +64,14 @@ def test_a_flights_recorder_dies_with_it(tmp_path):
     _kill_and_check_children(proc, expected=1)
 
 
-def test_the_mavlink_setpoint_worker_dies_with_its_mission(tmp_path):
-    with sitl_process("--speed", "5", "--start", "0,0") as port:
+def test_the_mavlink_setpoint_worker_lands_and_dies_with_its_mission(tmp_path):
+    stats = tmp_path / "sitl.json"
+    with sitl_process("--speed", "5", "--start", "0,0", "--stats", str(stats)) as port:
         proc = _start(["fly", "--link", f"mavlink://127.0.0.1:{port}", "--steps", "50",
                        "--config", small_mission(tmp_path, start=[0.0, 0.0, 0.0]),
                        "--out", "run", "--link-timeout", "5"], tmp_path)
         _wait_for_line(proc, "step   1/")
         _kill_and_check_children(proc, expected=2)  # the setpoint worker and the recorder
+    # Before it exited, the worker told the vehicle to land (MAV_CMD_NAV_LAND, 21): the
+    # mission that would have landed it is gone.
+    assert any(c[1] == 21 for c in json.loads(stats.read_text())["command_log"])

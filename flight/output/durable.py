@@ -53,11 +53,11 @@ class AppendLog:
             while view:
                 view = view[os.write(self._fd, view):]
             os.fsync(self._fd)
-        except OSError:
+        except OSError as exc:
             with contextlib.suppress(OSError):  # shrinking a file never needs space
                 os.ftruncate(self._fd, end)
                 os.fsync(self._fd)
-            raise
+            raise OSError(exc.errno, exc.strerror, str(self.path)) from None  # name the file
 
     def close(self) -> None:
         if self._fd >= 0:
