@@ -7,8 +7,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import trimesh
 
@@ -68,28 +71,42 @@ def test_a_viewer_that_is_not_there_costs_only_the_recording(tmp_path):
 def test_a_viewer_that_dies_mid_flight_costs_only_the_recording(tmp_path):
     # A real rerun gRPC server (the viewer's, headless), killed once the flight is under way.
     port = free_tcp_port()
+    # `rerun` is a Python wrapper that runs the viewer binary: its own process group, so
+    # that the kill reaches the binary too.
     viewer = subprocess.Popen([str(viewer_executable()), "--serve-grpc", "--port", str(port)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              start_new_session=True)
     try:
-        for line in viewer.stderr:
+        for line in viewer.stdout:
             if "Listening for gRPC connections" in line:
                 break
+        else:
+            raise AssertionError("the rerun server did not start")
         fly = subprocess.Popen([sys.executable, "-m", "flight.cli", "fly", "--link",
                                 "kinematic", "--steps", "40", "--config",
                                 small_mission(tmp_path), "--out", str(tmp_path / "run"),
                                 "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        for line in fly.stdout:
-            if line.startswith("step   1/"):
-                break
+        while not _connected_to(port):  # the recorder has reached the viewer
+            assert fly.poll() is None, fly.communicate()
+            time.sleep(0.05)
     finally:
-        viewer.kill()
+        os.killpg(viewer.pid, signal.SIGKILL)
         viewer.communicate()
     _, err = fly.communicate(timeout=600)
     assert fly.returncode == EXIT_RECORDING_LOST, err
     line = _one_line(err)
     assert f"127.0.0.1:{port}" in line and "kept" in line
+    assert "cannot start" not in line  # it had started: the viewer died under it
     _results_are_whole(tmp_path / "run", 40)
+
+
+def _connected_to(port: int) -> bool:
+    """Whether a TCP connection to 127.0.0.1:`port` is established (/proc/net/tcp: the
+    remote address column, state 01)."""
+    with open("/proc/net/tcp") as fh:
+        rows = [line.split() for line in fh.readlines()[1:]]
+    return any(row[2].endswith(f":{port:04X}") and row[3] == "01" for row in rows)
 
 
 def _rows(path) -> list[list[str]]:

@@ -384,6 +384,7 @@ def child_main(inbox, status) -> None:
     try:
         logger.close()
     except Exception as exc:  # a viewer that stopped taking the recording
-        give_up(f"finishing the rerun recording ({config.mode}): {_one_line(exc)}")
+        where = f" to {config.url}" if config.mode == "connect" else ""
+        give_up(f"finishing the rerun recording ({config.mode}{where}): {_one_line(exc)}")
     report("done", "")
     os._exit(0)  # the file is complete: skip the interpreter's slow teardown
