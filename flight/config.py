@@ -66,8 +66,9 @@ def integer(low: int, what: str | None = None, high: int | None = None) -> Rule:
     """An integer >= low (and <= high: a limit of flight.limits, named in the refusal)."""
     words = {0: "a non-negative integer", 1: "a positive integer"}
     if what is None:
-        what = (words.get(low, f"an integer >= {low}") if high is None
-                else f"an integer from {low} to {high:,} (flight.limits)")
+        what = words.get(low, f"an integer >= {low}")
+        if high is not None:
+            what += f", at most {high:,} (flight.limits)"
     return Rule(what, lambda v: is_int(v) and v >= low and (high is None or v <= high), int)
 
 

@@ -23,19 +23,20 @@ from flight.limits import (
 from tests.support import limited_bopomdp
 
 FLY = ["fly", "--link", "kinematic", "--rerun", "off"]
+AT_MOST = "must be a positive integer, at most"
 # Past the limit by one: the bound itself is what is checked, not a far-off value.
 REFUSED = [
-    (FLY + ["--steps", str(MAX_STEPS + 1)], {}, "steps must be an integer from 1 to"),
-    (FLY + ["--depth", str(MAX_DEPTH + 1)], {}, "depth must be an integer from 1 to"),
+    (FLY + ["--steps", str(MAX_STEPS + 1)], {}, f"steps {AT_MOST} 8,192"),
+    (FLY + ["--depth", str(MAX_DEPTH + 1)], {}, f"depth {AT_MOST}"),
     (FLY + ["--steps", str(MAX_READINGS // 8 + 1)], {}, "readings is more than"),
-    (FLY, {"iterations": MAX_ITERATIONS + 1}, "iterations must be an integer from 1 to"),
-    (FLY, {"grid": MAX_GRID + 1}, "grid must be an integer from 2 to"),
+    (FLY, {"iterations": MAX_ITERATIONS + 1}, f"iterations {AT_MOST}"),
+    (FLY, {"grid": MAX_GRID + 1}, "grid must be an integer >= 2, at most"),
     (FLY, {"samples": 2, "steps": MAX_READINGS // 2 + 1}, "readings is more than"),
     (FLY, {"speed": 0.05, "action_length": MAX_ACTION_S * 0.05 + 0.5}, "more than the limit"),
     (FLY + ["--terrain-size", "100000x100000"], {}, "more than 25,000,000 nodes"),
-    (["experiment", "--trials", str(MAX_TRIALS + 1)], {}, "trials must be an integer"),
-    (["experiment", "--workers", str(MAX_WORKERS + 1)], {}, "workers must be an integer"),
-    (["faults", "--seeds", str(MAX_TRIALS + 1)], {}, "--seeds must be an integer"),
+    (["experiment", "--trials", str(MAX_TRIALS + 1)], {}, f"trials {AT_MOST}"),
+    (["experiment", "--workers", str(MAX_WORKERS + 1)], {}, f"workers {AT_MOST}"),
+    (["faults", "--seeds", str(MAX_TRIALS + 1)], {}, f"--seeds {AT_MOST}"),
 ]
 
 

@@ -157,7 +157,7 @@ class SweepSpec:
     terrains: tuple[str, ...] = required(items(text("a name or a file"), "names"))
     kappas: tuple[float, ...] = required(items(number(0), "non-negative numbers"))
     depths: tuple[int, ...] = required(items(integer(1, high=MAX_DEPTH),
-                                             f"integers from 1 to {MAX_DEPTH}"))
+                                             f"positive integers, at most {MAX_DEPTH}"))
     planners: tuple[str, ...] = required(PLANNER_NAMES)
     sigmas: tuple[str, ...] = setting(("std",), items(one_of(SIGMA_READINGS), "sigmas"))
     sizes: tuple[tuple[float, float], ...] | None = setting(
