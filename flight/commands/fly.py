@@ -5,7 +5,10 @@ terrain and altitude, the link and its faults, the rerun mode (a live viewer nee
 binary), the signing key. Then the folder (new, or --force to replace a previous flight's
 files, or --resume to continue one), run.json, the recording, the link, the mission; at the
 end summary.json, reconstruction.ply and belief.png (docs/formats.md has every column and
-key). A flight that fails before it measured anything leaves nothing behind.
+key), and only then is the recording closed: a recording that failed (a full disk, a viewer
+not there or gone) costs itself alone, one line and status 1. A disk that fills under the
+logs is a failsafe (status 3: landed, the rows written before whole). A flight that fails
+before it measured anything leaves nothing behind.
 """
 
 from __future__ import annotations
