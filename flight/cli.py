@@ -4,8 +4,9 @@ Bad input (an unknown planner or terrain, a non-positive count, an unwritable or
 folder, malformed TOML, an unknown config key, a flight altitude below the terrain, NaN
 heights, an unreachable vehicle) prints one line `bopomdp: error: ...` on stderr and exits
 with status 2, never a traceback; BOPOMDP_DEBUG=1 shows the traceback instead. A failsafe
-that stopped a flight exits with status 3, an experiment with runs that failed after their
-retries with status 1.
+that stopped a flight (a full disk among them) exits with status 3, an experiment with runs
+that failed after their retries, or a flight whose recording alone failed, with status 1,
+a Ctrl-C at any moment with one line and status 130 (flight.interrupt).
 """
 
 from __future__ import annotations
@@ -17,32 +18,38 @@ from collections.abc import Sequence
 from importlib import metadata
 from typing import NoReturn
 
-from flight.config import ConfigError
-from flight.experiments.config import (
-    BEHAVIOUR_DEFAULTS,
-    DEFAULT_PLANNERS,
-    DEFAULT_TRIALS,
-    EXPERIMENT_DEFAULTS,
-    EXPERIMENT_LINKS,
-)
-from flight.experiments.executors import EXECUTORS
-from flight.links.protocol import LinkError
-from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
-from flight.mission.config import MissionConfig as M
-from flight.output.recorder import MODES
-from flight.output.run_folder import release_all
-from planner.hyper import MEAN_MODELS
-from planner.kernels import KERNELS
-from planner.planners import PLANNERS
-from planner.reward import REWARD_UNITS, SIGMA_READINGS
-from twin.faults import describe_faults
-from twin.models.terrain_gen import GENERATORS
-from twin.sitl.link_faults import RANGE_FAULTS
+from flight.interrupt import EXIT_INTERRUPTED, INTERRUPTED, quiet_interrupt
+
+with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their traceback
+    from flight.config import ConfigError
+    from flight.experiments.config import (
+        BEHAVIOUR_DEFAULTS,
+        DEFAULT_PLANNERS,
+        DEFAULT_TRIALS,
+        EXPERIMENT_DEFAULTS,
+        EXPERIMENT_LINKS,
+    )
+    from flight.experiments.executors import EXECUTORS
+    from flight.limits import describe_limits
+    from flight.links.protocol import LinkError
+    from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
+    from flight.mission.config import MissionConfig as M
+    from flight.output.recorder import MODES
+    from flight.output.run_folder import release_all
+    from planner.hyper import MEAN_MODELS
+    from planner.kernels import KERNELS
+    from planner.planners import PLANNERS
+    from planner.reward import REWARD_UNITS, SIGMA_READINGS
+    from twin.faults import describe_faults
+    from twin.models.terrain_gen import GENERATORS
+    from twin.sitl.link_faults import RANGE_FAULTS
 
 PROG = "bopomdp"
 EXIT_USAGE = 2
 COMMANDS = ("fly", "experiment", "sitl", "faults", "view")
 TERRAINS = ", ".join(GENERATORS)
+LIMITS_HELP = (f"Limits (flight.limits; past one, a one-line refusal before anything is "
+               f"allocated): {describe_limits()}.")
 
 
 class UsageError(ConfigError):
@@ -136,7 +143,8 @@ def _fly_parser(sub) -> None:
         description="Fly one mapping mission (plan a spline with the planner, fly it, "
                     "measure the ground, update the GP belief) and write a run folder: "
                     "observations.csv, steps.csv, run.json, summary.json, "
-                    "reconstruction.ply, belief.png, flight.rrd (docs/formats.md).")
+                    "reconstruction.ply, belief.png, flight.rrd (docs/formats.md).",
+        epilog=LIMITS_HELP)
     _mission_flags(fly, {})
     fly.add_argument("--planner", default=None,
                      help=f"{', '.join(PLANNERS)} (default {M.planner}; exhaustive: every "
@@ -184,7 +192,8 @@ def _experiment_parser(sub) -> None:
         description="Trials x planners on the paper's ideal point robot, on a local process "
                     "pool or Ray; writes trials.csv, trial_metrics.csv, summary.json, "
                     "table1.md and accumulated_reward.png (docs/formats.md). Crash-safe: "
-                    "--resume continues an interrupted run to the same files.")
+                    "--resume continues an interrupted run to the same files.",
+        epilog=LIMITS_HELP)
     e = EXPERIMENT_DEFAULTS
     _mission_flags(exp, e)
     exp.add_argument("--planners", default=None, metavar="A,B,...",
@@ -369,8 +378,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"this machine)", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+        print(INTERRUPTED, file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         release_all()  # the run folders' writer locks end with the command
 
