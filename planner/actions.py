@@ -8,6 +8,10 @@ same turn angle, then scaled so that its arc length is exactly `length`.
 
 The shapes are built once in the pose's local frame; an action at a pose is that shape
 rotated and translated, which keeps the tree search cheap.
+
+The same construction at any turn between the sharpest two (`ActionSet.action_at`) is the
+continuous action space that planner/bo_mcts.py searches; the five shapes are its points
+at 0, +-30 and +-60 degrees, and `ActionSet.offers` applies the same bounds rule to it.
 """
 
 from __future__ import annotations
@@ -23,12 +27,17 @@ _GL_U, _GL_W = (_GL_X + 1.0) / 2.0, _GL_W / 2.0
 # Dense u table for inverting the arc length (the speed of these shapes varies < 2x).
 _U_TABLE = np.linspace(0.0, 1.0, 1025)
 
+# index of an Action at a turn outside the discrete set (planner/bo_mcts.py proposes them).
+CONTINUOUS = -2
+
 
 # How far, in action lengths, a walk of offered actions and turn-backs can stray outside
 # the action set's bounds (the turn-back from a pose already outside them swings out
 # 0.54 L at worst over 40 random walks of 3000 actions; tests/test_actions.py): bounds
 # kept this much inside the mapped area keep every sample inside it.
 TURN_BACK_SWING = 0.6
+# The turn-back turns by this fraction of pi (171 degrees): a near U-turn.
+TURN_BACK_FRACTION = 0.95
 
 
 @dataclass(frozen=True)
@@ -46,6 +55,14 @@ class Pose:
 
 def _powers(u: np.ndarray, order: int = 0) -> np.ndarray:
     """Rows [1, u, u^2, u^3] differentiated `order` times w.r.t. u: shape (4, len(u))."""
+    if order == 1 and u is _GL_U:  # the two tables every shape needs, computed once
+        return _GL_U_D1
+    if order == 1 and u is _U_TABLE:
+        return _U_TABLE_D1
+    return _powers_of(u, order)
+
+
+def _powers_of(u: np.ndarray, order: int) -> np.ndarray:
     u = np.atleast_1d(np.asarray(u, dtype=float))
     one, zero = np.ones_like(u), np.zeros_like(u)
     if order == 0:
@@ -55,6 +72,9 @@ def _powers(u: np.ndarray, order: int = 0) -> np.ndarray:
     if order == 2:
         return np.stack([zero, zero, 2 * one, 6 * u])
     raise ValueError(f"derivative order {order} not supported")
+
+
+_GL_U_D1, _U_TABLE_D1 = _powers_of(_GL_U, 1), _powers_of(_U_TABLE, 1)
 
 
 def arc_length(beta: np.ndarray, u_end: float = 1.0) -> float:
@@ -95,7 +115,10 @@ class Action:
         constant speed), metres, shape (M, 2); the start itself is not sampled.
     sample_u: the spline parameter of each sample point, shape (M,).
     end: the pose after the action.
-    index: which shape of the action set (0 .. n_shapes-1), or -1 for the turn-back.
+    index: which shape of the action set (0 .. n_shapes-1), -1 for the turn-back, or
+        CONTINUOUS for a turn between them (ActionSet.action_at).
+    turn: the heading change, rad (left positive): the end heading is the start's plus
+        turn, since the Hermite end tangent is the circular arc's.
     """
 
     beta: np.ndarray
@@ -106,6 +129,7 @@ class Action:
     length: float
     index: int
     name: str
+    turn: float = float("nan")
 
     def position(self, u: np.ndarray) -> np.ndarray:
         """C(u), metres, shape (len(u), 2)."""
@@ -160,7 +184,8 @@ class ActionSet:
                 raise ValueError(f"bounds {self.bounds} leave no room inside margin {self.margin}")
         shapes = [self._local(turn) for turn in self.turns]
         object.__setattr__(self, "_shapes", shapes)
-        object.__setattr__(self, "_turn_back", {side: self._local(side * np.pi * 0.95)
+        object.__setattr__(self, "_turn_back", {side: self._local(side * np.pi
+                                                                  * TURN_BACK_FRACTION)
                                                 for side in (-1, 1)})
 
     def _local(self, turn: float):
@@ -175,7 +200,7 @@ class ActionSet:
         tangent = beta @ _powers(np.array([1.0]), 1)
         return beta, pts, u, pts[-1], float(np.arctan2(tangent[1, 0], tangent[0, 0]))
 
-    def _place(self, local, pose: Pose, index: int, name: str) -> Action:
+    def _place(self, local, pose: Pose, index: int, name: str, turn: float) -> Action:
         beta_l, pts_l, u, end_l, dheading = local
         c, s = np.cos(pose.heading), np.sin(pose.heading)
         rot = np.array([[c, -s], [s, c]])
@@ -185,7 +210,7 @@ class ActionSet:
         end_xy = rot @ end_l + (pose.x, pose.y)
         heading = float(np.angle(np.exp(1j * (pose.heading + dheading))))
         return Action(beta, pts, u, pose, Pose(float(end_xy[0]), float(end_xy[1]), heading),
-                      self.length, index, name)
+                      self.length, index, name, float(turn))
 
     def _violation(self, xy: np.ndarray) -> np.ndarray:
         """How far each point (k, 2) lies outside the bounds shrunk by the margin, metres."""
@@ -209,9 +234,39 @@ class ActionSet:
     def size(self) -> int:
         return len(self._shapes)
 
+    # --- the continuous action space: one shape per turn in turn_bounds -----------------
+    @property
+    def turn_bounds(self) -> tuple[float, float]:
+        """The interval of heading changes (rad) the continuous space spans: that of the
+        discrete turns (+-60 degrees), where every shape follows its circular arc (the
+        Hermite curvature stays within 0.5 % of turn / length; it reaches 21 % at the
+        turn-back's 171 degrees) and the twin flies it at the cruise speed
+        (vehicle.reference.cornering_speed)."""
+        return float(min(self.turns)), float(max(self.turns))
+
+    def action_at(self, pose: Pose, turn: float) -> Action:
+        """The shape turning by `turn` rad (within turn_bounds) from `pose`, ignoring the
+        bounds (`offers` says whether actions() would accept it). A turn of the discrete
+        set gives exactly that action, its index and name included."""
+        lo, hi = self.turn_bounds
+        turn = float(turn)
+        if not lo <= turn <= hi:
+            raise ValueError(f"turn {turn} rad lies outside the action space [{lo}, {hi}]")
+        if turn in self.turns:
+            i = self.turns.index(turn)
+            return self._place(self._shapes[i], pose, i, f"turn{np.degrees(turn):+.0f}", turn)
+        return self._place(self._local(turn), pose, CONTINUOUS,
+                           f"turn{np.degrees(turn):+.1f}", turn)
+
+    def offers(self, action: Action) -> bool:
+        """Whether `action` keeps the rule of actions(): every sample inside the bounds, or,
+        from a start outside them (after a turn-back), never farther out and ending closer
+        in."""
+        return self._acceptable(action, float(self._violation(action.start.xy[None])[0]))
+
     def all_actions(self, pose: Pose) -> list[Action]:
         """Every shape from `pose`, ignoring the bounds."""
-        return [self._place(local, pose, i, f"turn{np.degrees(t):+.0f}")
+        return [self._place(local, pose, i, f"turn{np.degrees(t):+.0f}", t)
                 for i, (local, t) in enumerate(zip(self._shapes, self.turns, strict=True))]
 
     def actions(self, pose: Pose) -> list[Action]:
@@ -231,6 +286,7 @@ class ActionSet:
         else:
             x0, x1, y0, y1 = self.bounds
             centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
-        options = [self._place(self._turn_back[side], pose, -1, "turn-back") for side in (-1, 1)]
+        options = [self._place(self._turn_back[side], pose, -1, "turn-back",
+                               side * np.pi * TURN_BACK_FRACTION) for side in (-1, 1)]
         return min(options, key=lambda a: (round(float(self._violation(a.points).max()), 9),
                                            float(np.linalg.norm(a.end.xy - centre))))

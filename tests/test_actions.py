@@ -2,9 +2,11 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from planner.actions import TURN_BACK_SWING, ActionSet, Pose
+from planner.actions import CONTINUOUS, TURN_BACK_SWING, ActionSet, Pose
 
 
 def numeric_arc_length(action):
@@ -137,3 +139,79 @@ def test_the_turn_back_bends_within_a_quarter_of_its_arc():
     k = np.abs(_curvature_by_three_points(a))
     arc = 0.95 * np.pi
     assert arc * 0.75 < k.min() and k.max() < arc * 1.25
+
+
+# --- the continuous action space (ActionSet.action_at) -----------------------------------
+AREA = 5.0
+_CONTINUOUS = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING)
+_lo, _hi = _CONTINUOUS.turn_bounds
+# Poses within 1.5 action lengths of a wall (inside or just outside the margin), any heading.
+_near_wall = st.tuples(st.floats(AREA - TURN_BACK_SWING - 1.5, AREA), st.floats(-AREA, AREA),
+                       st.floats(-np.pi, np.pi), st.integers(0, 3))
+
+
+def _pose_near_wall(args) -> Pose:
+    along_wall, across, heading, side = args
+    # Rotate the east wall's pose by side * 90 degrees: the four walls and their corners.
+    c, s = np.cos(side * np.pi / 2), np.sin(side * np.pi / 2)
+    x, y = c * along_wall - s * across, s * along_wall + c * across
+    return Pose(float(x), float(y), float(heading + side * np.pi / 2))
+
+
+@settings(max_examples=150, deadline=None)
+@given(_near_wall, st.floats(_lo, _hi))
+def test_a_continuous_action_keeps_every_guarantee_of_the_five(args, turn):
+    pose = _pose_near_wall(args)
+    a = _CONTINUOUS.action_at(pose, turn)
+    # Starts at the pose, leaving along its heading (continuity with the previous action).
+    np.testing.assert_allclose(a.position(np.array([0.0]))[0], pose.xy, atol=1e-12)
+    t0 = a.derivative(np.array([0.0]))[0]
+    assert np.angle(np.exp(1j * (np.arctan2(t0[1], t0[0]) - pose.heading))) == \
+        pytest.approx(0.0, abs=1e-9)
+    # Ends turned by exactly `turn`, at the stated arc length (independent quadrature).
+    assert np.angle(np.exp(1j * (a.end.heading - pose.heading - turn))) == \
+        pytest.approx(0.0, abs=1e-9)
+    assert numeric_arc_length(a) == pytest.approx(a.length, abs=1e-6)
+    # Samples at equal arc length: 1025-point table, linear interpolation, ~1e-6 m.
+    s = np.array([quad(lambda u: float(np.linalg.norm(a.derivative(np.array([u]))[0])),
+                       0.0, ui)[0] for ui in a.sample_u])
+    np.testing.assert_allclose(s, np.arange(1, 9) / 8 * a.length, atol=1e-5)
+    # The bounds rule, checked against the points themselves: an offered action from a
+    # start inside the margin keeps every sample inside it.
+    inside = np.abs(pose.xy).max() <= AREA - TURN_BACK_SWING
+    if _CONTINUOUS.offers(a) and inside:
+        assert np.abs(a.points).max() <= AREA - TURN_BACK_SWING
+    if not _CONTINUOUS.offers(a) and inside:
+        assert np.abs(a.points).max() > AREA - TURN_BACK_SWING
+
+
+def test_the_continuous_space_passes_through_the_five_and_refuses_wider_turns():
+    s = ActionSet()
+    pose = Pose(0.4, -1.0, 2.0)
+    for a in s.all_actions(pose):
+        b = s.action_at(pose, a.turn)
+        assert (b.index, b.name) == (a.index, a.name)
+        np.testing.assert_array_equal(b.points, a.points)
+    # Between two of the five, the shape lies between them: its end heading too.
+    mid = s.action_at(pose, np.radians(45))
+    assert mid.index == CONTINUOUS and mid.name == "turn+45.0"
+    assert s.all_actions(pose)[3].end.heading < mid.end.heading < s.all_actions(pose)[4].end.heading
+    with pytest.raises(ValueError, match="outside the action space"):
+        s.action_at(pose, np.radians(61))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_a_random_walk_of_continuous_turns_never_leaves_the_area(seed):
+    # The mission's rule (TURN_BACK_SWING inside the area) holds for any turn in the
+    # bounds: a walk of 300 uniformly drawn turns, each kept only if offered (else one of
+    # the five that is, else the turn-back), keeps every sample inside the area.
+    rng = np.random.default_rng(seed)
+    pose = Pose(*rng.uniform(-AREA + 1, AREA - 1, 2), float(rng.uniform(-np.pi, np.pi)))
+    for _ in range(300):
+        a = _CONTINUOUS.action_at(pose, float(rng.uniform(_lo, _hi)))
+        if not _CONTINUOUS.offers(a):
+            offered = _CONTINUOUS.actions(pose)
+            a = offered[int(rng.integers(len(offered)))]
+        assert np.abs(a.points).max() <= AREA
+        pose = a.end
