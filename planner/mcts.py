@@ -101,14 +101,15 @@ class MCTS:
             if v.untried is None:
                 v.untried = list(self._actions_at(v.key, v.pose, actions))
                 # All children of a node will be tried: project them in one product.
-                look.blocks([v.key + (a.index,) for a in v.untried],
+                look.blocks([self._key(v.key, a) for a in v.untried],
                             [a.points for a in v.untried])
-            if v.untried:  # line 16
-                a = v.untried.pop(int(rng.integers(len(v.untried))))  # line 17
-                block = look.block(v.key + (a.index,), a.points)
+            a = self._untried_action(v, look, actions, rng)  # lines 16-17
+            if a is not None:
+                key = self._key(v.key, a)
+                block = look.block(key, a.points)
                 last = v.depth + 1 == self.depth
                 r, belief = look.step(v.belief, block, rng, extend=not last)  # lines 18-19
-                child = Node(v.key + (a.index,), a.end, v.depth + 1, belief, a, r)
+                child = Node(key, a.end, v.depth + 1, belief, a, r)
                 v.children.append(child)
                 self._count += 1
                 path.append(child)
@@ -116,6 +117,18 @@ class MCTS:
             v = self._best_child(v)  # line 22
             path.append(v)
         return path
+
+    def _untried_action(self, v: Node, look: Lookahead, actions: ActionSet,
+                        rng: np.random.Generator) -> Action | None:
+        """Lines 16-17: a random untried action of `v`, or None when all were tried."""
+        if v.untried:
+            return v.untried.pop(int(rng.integers(len(v.untried))))
+        return None
+
+    @staticmethod
+    def _key(key: tuple, action: Action) -> tuple:
+        """The name of the node (and trajectory block) `action` leads to from `key`."""
+        return key + (action.index,)
 
     def _actions_at(self, key: tuple[int, ...], pose: Pose,
                     actions: ActionSet) -> list[Action]:
@@ -150,7 +163,7 @@ class MCTS:
         for d in range(leaf.depth, self.depth):
             offered = self._actions_at(key, pose, actions)
             a = offered[int(rng.integers(len(offered)))]
-            key = key + (a.index,)
+            key = self._key(key, a)
             last = d + 1 == self.depth
             r, belief = look.step(belief, look.block(key, a.points), rng, extend=not last)
             total += weight * r

@@ -6,16 +6,21 @@ myopic    Eq. myopic_continuous_planning: exhaustive over the actions, Eq. traj_
 sbo       Marchant et al. 2014: tree search with the UCB reward mu + kappa sigma
 bopomdp   Algorithm MCTS with Eq. traj_val_belief
 exhaustive every action sequence to `depth` (the exact answer MCTS approximates)
+bopomdp-continuous, sbo-continuous, myopic-continuous  the same over the continuous turn
+          (planner/bo_mcts.py; ActionSet.action_at)
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from planner.actions import Action, ActionSet, Pose
+from planner.bo_mcts import BOMCTS
 from planner.gp import GaussianProcess
 from planner.lookahead import FANTASIES, Lookahead
 from planner.mcts import CHOICES, MCTS, exhaustive_values
@@ -138,11 +143,14 @@ class TreePlanner(_Base):
     def _choose(self, belief, pose, actions):
         c = self.config
         look = Lookahead(belief, c.kappa, self.kind, c.sigma, c.fantasy, c.units)
-        search = MCTS(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
-        result = search.search(look, pose, actions, self.rng)
+        result = self._search().search(look, pose, actions, self.rng)
         children = list(result.children)
         index = next(i for i, ch in enumerate(children) if ch.action is result.action)
         return [ch.action for ch in children], [ch.R for ch in children], index
+
+    def _search(self) -> MCTS:
+        c = self.config
+        return MCTS(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
 
 
 class SBOPlanner(TreePlanner):
@@ -150,6 +158,61 @@ class SBOPlanner(TreePlanner):
 
     name = "sbo"
     kind = "ucb"
+
+
+class ContinuousTreePlanner(TreePlanner):
+    """BO-POMDP over the continuous turn: MCTS whose nodes widen by BO (planner/bo_mcts.py)."""
+
+    name = "bopomdp-continuous"
+
+    def _search(self) -> MCTS:
+        c = self.config
+        return BOMCTS(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
+
+
+class ContinuousSBOPlanner(ContinuousTreePlanner):
+    """SBO's tree (UCB reward mu + kappa sigma) over the continuous turn."""
+
+    name = "sbo-continuous"
+    kind = "ucb"
+
+
+class ContinuousMyopicPlanner(MyopicPlanner):
+    """Eq. myopic_continuous_planning over the continuous turn: Eq. traj_val_belief of the
+    offered discrete actions, then a bounded Brent search over the turn between the best
+    one's neighbours (the reward is multimodal in the turn; the five seeds bracket its
+    best mode). A turn whose spline the bounds refuse scores -inf."""
+
+    name = "myopic-continuous"
+
+    def _choose(self, belief, pose, actions):
+        look = Lookahead(belief, self.config.kappa, self.kind, self.config.sigma, "mean",
+                         self.config.units)
+        offered = actions.actions(pose)
+        blocks = look.blocks([(a.turn,) for a in offered], [a.points for a in offered])
+        values = [look.step(look.root, b, extend=False)[0] for b in blocks]
+        best = int(np.argmax(values))
+        if offered[best].index == -1:  # cornered: the turn-back is the only action
+            return offered, values, best
+        lo, hi = actions.turn_bounds
+        turns = sorted(actions.turns)
+        i = turns.index(offered[best].turn)
+        cell = (turns[max(i - 1, 0)], turns[min(i + 1, len(turns) - 1)])
+        found: dict[float, Action] = {}
+
+        def negative_reward(turn: float) -> float:
+            a = actions.action_at(pose, float(np.clip(turn, lo, hi)))
+            if not actions.offers(a):
+                return math.inf
+            found[a.turn] = a
+            return -look.step(look.root, look.block((a.turn,), a.points), extend=False)[0]
+
+        res = minimize_scalar(negative_reward, bounds=cell, method="bounded",
+                              options={"xatol": 1e-4})
+        if math.isfinite(res.fun) and -res.fun > values[best]:
+            a = found[float(np.clip(res.x, lo, hi))]
+            offered, values, best = offered + [a], values + [-float(res.fun)], len(offered)
+        return offered, values, best
 
 
 class ExhaustivePlanner(_Base):
@@ -173,6 +236,10 @@ PLANNERS: dict[str, type[_Base]] = {
     "sbo": SBOPlanner,
     "bopomdp": TreePlanner,
     "exhaustive": ExhaustivePlanner,
+    # Added after the paper's: mission streams are seeded by a planner's position here.
+    "bopomdp-continuous": ContinuousTreePlanner,
+    "myopic-continuous": ContinuousMyopicPlanner,
+    "sbo-continuous": ContinuousSBOPlanner,
 }
 
 

@@ -1,0 +1,97 @@
+"""The defaults of the continuous planner's BO proposal (planner/bo_mcts.py ActionBO),
+each by a small measurement on the mission-like beliefs of bench_planner.py.
+
+Run: .venv/bin/python benchmarks/bench_action_bo.py
+1. Acquisition (length scale, beta): at depth 1 a child's return is its own reward, so the
+   root's best child after 300 iterations can be compared with the best offered turn on a
+   481-point grid (0.25 degree). Prints the mean regret as a share of the grid optimum's
+   gain over the best of the five discrete actions (0: the five, 1: the optimum), over
+   poses along paths at n = 50, 200 and 400.
+2. Progressive widening (k, alpha): planning time at depth 3, 300 iterations, n = 400,
+   as a multiple of the discrete tree's (median over poses, both timed in the same run),
+   and the tree's nodes.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from bench_planner import mission_belief  # noqa: E402
+
+from planner.bo_mcts import BOMCTS, ActionBO  # noqa: E402
+from planner.lookahead import Lookahead  # noqa: E402
+from planner.mcts import MCTS  # noqa: E402
+
+POSES = 8
+
+
+def _poses(actions, poses):
+    """Poses with at least two offered actions (a cornered pose has nothing to choose)."""
+    return [p for p in poses if len(actions.actions(p)) > 1][-POSES:]
+
+
+def grid_optimum(look: Lookahead, actions, pose) -> float:
+    lo, hi = actions.turn_bounds
+    best = -np.inf
+    for turn in np.linspace(lo, hi, 481):
+        a = actions.action_at(pose, float(turn))
+        if actions.offers(a):
+            best = max(best, look.step(look.root, look.block(("grid", turn), a.points),
+                                       extend=False)[0])
+    return best
+
+
+def acquisition() -> None:
+    print("1. acquisition: share of the grid optimum's gain over the five left unrealised")
+    cases = []
+    for n in (50, 200, 400):
+        gp, actions, poses = mission_belief(n, np.random.default_rng(n))
+        for pose in _poses(actions, poses):
+            look = Lookahead(gp, 5.0)
+            five = max(look.step(look.root, look.block((a.turn,), a.points), extend=False)[0]
+                       for a in actions.actions(pose))
+            cases.append((gp, actions, pose, five, grid_optimum(look, actions, pose)))
+    cases = [c for c in cases if c[4] - c[3] > 1e-6]  # the five already optimal: no signal
+    print(f"   {len(cases)} poses where the grid beats the five")
+    for ell in (0.15, 0.3, 0.6):
+        for beta in (0.5, 1.0, 2.0):
+            regrets = []
+            for gp, actions, pose, five, best in cases:
+                search = BOMCTS(1, 300, settings=ActionBO(lengthscale=ell, beta=beta))
+                result = search.search(Lookahead(gp, 5.0), pose, actions,
+                                       np.random.default_rng(0))
+                found = max(c.reward for c in result.children)
+                regrets.append((best - found) / (best - five))
+            print(f"   lengthscale {ell:4.2f} rad, beta {beta:3.1f}: mean regret "
+                  f"{np.mean(regrets):.3f}, worst {np.max(regrets):.3f}")
+
+
+def widening() -> None:
+    print("2. widening at depth 3, 300 iterations, n = 400: time vs the discrete tree")
+    gp, actions, poses = mission_belief(400, np.random.default_rng(400))
+    poses = _poses(actions, poses)
+
+    def timed(search):
+        times, nodes = [], []
+        for pose in poses:
+            t0 = time.perf_counter()
+            r = search.search(Lookahead(gp, 5.0), pose, actions, np.random.default_rng(1))
+            times.append(time.perf_counter() - t0)
+            nodes.append(r.nodes)
+        return float(np.median(times)), float(np.mean(nodes))
+
+    for k, alpha in ((1.0, 0.5), (0.5, 0.5), (1.0, 0.4), (0.5, 0.6)):
+        base, base_nodes = timed(MCTS(3, 300))
+        t, nodes = timed(BOMCTS(3, 300, settings=ActionBO(widen_k=k, widen_alpha=alpha)))
+        print(f"   k {k:3.1f}, alpha {alpha:3.1f}: {t / base:4.2f}x the discrete tree's time, "
+              f"{nodes:5.1f} nodes (discrete {base_nodes:5.1f})")
+
+
+if __name__ == "__main__":
+    acquisition()
+    widening()

@@ -1,0 +1,182 @@
+"""MCTS over the continuous action space, each node's next action proposed by Bayesian
+optimisation over the turn (the paper's future work; Morere, Marchant and Ramos, IROS 2018).
+
+A node first tries the discrete set's offered actions (the turns 0, +-30, +-60 degrees, in
+random order, as planner/mcts.py does); after that it may grow one more child whenever
+progressive widening allows (at most max(seeds, k N^alpha) children after N visits;
+Couetoux et al. 2011). The new child's turn maximises a UCB acquisition
+
+    a(theta) = mu(theta) + beta sd(theta)
+
+of a small 1-D GP over the turn fitted to the children's mean returns R_i / N_i
+(standardised; RBF kernel; observation noise noise / N_i, since a mean of N_i noisy returns
+has 1/N_i of their variance). The acquisition is maximised on a grid over the turn bounds,
+refined by a parabolic step in the best grid cell; a turn whose spline the bounds rule
+refuses (ActionSet.offers) is dropped with its cell and the next best cell is tried.
+
+Keys name nodes by their turns (not the discrete index), so a rollout's discrete action
+and a tree child of the same turn share their trajectory block.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.actions import Action, ActionSet
+from planner.lookahead import Lookahead
+from planner.mcts import MCTS, Node
+
+
+@dataclass(frozen=True)
+class ActionBO:
+    """The proposal's settings (defaults measured in docs/benchmarks.md, "Continuous actions").
+
+    lengthscale: RBF length scale over the turn, rad. beta: UCB weight (standardised returns).
+    noise: observation noise variance of one return, in standardised units (a child of N
+        visits gets noise / N). widen_k, widen_alpha: progressive widening, at most
+        max(seeds, floor(widen_k N^widen_alpha)) children after N visits.
+    grid: acquisition grid points over the turn bounds. tries: proposals per expansion
+        whose spline the bounds refuse before the node stops widening.
+    """
+
+    lengthscale: float = 0.3
+    beta: float = 1.0
+    noise: float = 0.1
+    widen_k: float = 0.5
+    widen_alpha: float = 0.5
+    grid: int = 61
+    tries: int = 3
+
+    def __post_init__(self) -> None:
+        for name in ("lengthscale", "noise", "widen_k"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
+        if not (math.isfinite(self.beta) and self.beta >= 0):
+            raise ValueError(f"beta must be >= 0, got {self.beta}")
+        if not 0 < self.widen_alpha < 1:
+            raise ValueError(f"widen_alpha must be in (0, 1), got {self.widen_alpha}")
+        if self.grid < 3 or self.tries < 1:
+            raise ValueError("the acquisition needs a grid of >= 3 points and >= 1 try")
+
+
+class TurnGP:
+    """A 1-D GP over the turn fitted to the children's mean returns.
+
+    turns (c,) rad, means (c,) mean returns, visits (c,) their counts; c >= 1.
+    """
+
+    def __init__(self, turns: np.ndarray, means: np.ndarray, visits: np.ndarray,
+                 settings: ActionBO) -> None:
+        self.turns = np.asarray(turns, dtype=float)
+        y = np.asarray(means, dtype=float)
+        scale = float(np.std(y)) or 1.0
+        self._y = (y - float(np.mean(y))) / scale
+        self._ell = settings.lengthscale
+        K = self._k(self.turns, self.turns)
+        K[np.diag_indices_from(K)] += settings.noise / np.asarray(visits, dtype=float)
+        # R&W Alg. 2.1: L = chol(K + Sigma_n), alpha = L^T \ (L \ y).
+        self._L = np.linalg.cholesky(K)
+        self._alpha = np.linalg.solve(self._L.T, np.linalg.solve(self._L, self._y))
+
+    def _k(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        d = (a[:, None] - b[None, :]) / self._ell
+        return np.exp(-0.5 * d * d)
+
+    def mean_sd(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and std of the standardised return at turns theta (k,)."""
+        Ks = self._k(np.atleast_1d(theta), self.turns)  # (k, c)
+        v = np.linalg.solve(self._L, Ks.T)
+        return Ks @ self._alpha, np.sqrt(np.maximum(1.0 - np.sum(v * v, axis=0), 0.0))
+
+    def ucb(self, theta: np.ndarray, beta: float) -> np.ndarray:
+        mu, sd = self.mean_sd(theta)
+        return mu + beta * sd
+
+
+def maximise_ucb(gp: TurnGP, beta: float, bounds: tuple[float, float], grid: int,
+                 excluded: list[tuple[float, float]] = ()) -> tuple[float, tuple[float, float]]:
+    """argmax of the UCB over [lo, hi] outside the `excluded` intervals: the best point of
+    a `grid`-point grid, refined by the vertex of the parabola through it and its two
+    neighbours (one closed-form step of Brent's parabolic interpolation: the acquisition
+    is smooth over the length scale, ~8 cells of the default grid, so near its maximum it
+    is a parabola to O(h^3); tests/test_bo_mcts.py checks the result against a 20001-point
+    grid). Returns the turn and its cell (a caller that refuses the turn excludes it)."""
+    lo, hi = bounds
+    theta = np.linspace(lo, hi, grid)
+    values = gp.ucb(theta, beta)
+    for a, b in excluded:
+        values[(theta >= a) & (theta <= b)] = -np.inf
+    i = int(np.argmax(values))
+    if not np.isfinite(values[i]):
+        return math.nan, (lo, hi)
+    cell = (float(theta[max(i - 1, 0)]), float(theta[min(i + 1, grid - 1)]))
+    if 0 < i < grid - 1 and np.isfinite(values[i - 1]) and np.isfinite(values[i + 1]):
+        f0, f1, f2 = values[i - 1], values[i], values[i + 1]
+        curvature = f0 - 2.0 * f1 + f2
+        if curvature < 0:  # a maximum: vertex at theta_i + h (f0 - f2) / (2 curvature)
+            h = theta[1] - theta[0]
+            vertex = float(theta[i] + h * 0.5 * (f0 - f2) / curvature)
+            if gp.ucb(np.array([vertex]), beta)[0] > f1:
+                return vertex, cell
+    return float(theta[i]), cell
+
+
+class BOMCTS(MCTS):
+    """Algorithm MCTS whose nodes widen over the continuous turn by BO (module docstring)."""
+
+    def __init__(self, *args, settings: ActionBO | None = None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.settings = settings or ActionBO()
+
+    @staticmethod
+    def _key(key: tuple, action: Action) -> tuple:
+        return key + (action.turn,)
+
+    def search(self, look: Lookahead, pose, actions: ActionSet, rng: np.random.Generator):
+        self._closed: set[int] = set()
+        return super().search(look, pose, actions, rng)
+
+    def _untried_action(self, v: Node, look: Lookahead, actions: ActionSet,
+                        rng: np.random.Generator) -> Action | None:
+        seed = super()._untried_action(v, look, actions, rng)
+        if seed is not None:
+            return seed
+        c = self.settings
+        if id(v) in self._closed or len(v.children) >= max(
+                len(self._actions_at(v.key, v.pose, actions)),
+                math.floor(c.widen_k * v.N ** c.widen_alpha)):
+            return None
+        action = self.propose(v, actions)
+        if action is None:
+            self._closed.add(id(v))
+        return action
+
+    def propose(self, v: Node, actions: ActionSet) -> Action | None:
+        """The offered action maximising the UCB over `v`'s children, or None (a node whose
+        only offer is the turn-back, or `tries` refused turns)."""
+        children = v.children
+        if any(ch.action.index == -1 for ch in children):
+            return None  # cornered: the turn-back is the node's only action
+        c = self.settings
+        gp = TurnGP(np.array([ch.action.turn for ch in children]),
+                    np.array([ch.R / ch.N for ch in children]),
+                    np.array([ch.N for ch in children]), c)
+        lo, hi = actions.turn_bounds
+        # Half a grid cell around each child's turn: never propose a turn already tried.
+        half = 0.5 * (hi - lo) / (c.grid - 1)
+        tried = gp.turns
+        excluded = [(t - half, t + half) for t in tried]
+        for _ in range(c.tries):
+            turn, cell = maximise_ucb(gp, c.beta, (lo, hi), c.grid, excluded)
+            if math.isnan(turn):
+                return None
+            if np.min(np.abs(tried - turn)) > half:
+                action = actions.action_at(v.pose, turn)
+                if actions.offers(action):
+                    return action
+            excluded.append(cell)
+        return None

@@ -1,0 +1,172 @@
+"""The continuous planners: BO proposals inside the tree (planner/bo_mcts.py) and the
+continuous myopic planner."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_actions import AREA, _pose_near_wall, numeric_arc_length
+
+from planner.actions import TURN_BACK_SWING, ActionSet, Pose
+from planner.bo_mcts import BOMCTS, ActionBO, TurnGP, maximise_ucb
+from planner.gp import GaussianProcess
+from planner.kernels import RBF
+from planner.lookahead import Lookahead
+from planner.mcts import Node
+from planner.planners import PLANNERS, PlannerConfig, make_planner
+from planner.reward import trajectory_reward
+
+ACTIONS = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING)
+LO, HI = ACTIONS.turn_bounds
+
+
+def belief(n=60, seed=0):
+    rng = np.random.default_rng(seed)
+    gp = GaussianProcess(RBF(1.0, 1.2), noise_var=1e-3)
+    X = rng.uniform(-AREA, AREA, (n, 2))
+    gp.add(X, np.tanh(X[:, 0] - X[:, 1]))
+    return gp
+
+
+def _walk(node):
+    yield node
+    for child in node.children:
+        yield from _walk(child)
+
+
+# Poses a mission reaches near a wall: inside the action bounds (the margin), within 1.5
+# action lengths of them (a start drawn there, or the end of an offered action).
+_EDGE = AREA - TURN_BACK_SWING
+_reachable_near_wall = st.tuples(st.floats(_EDGE - 1.5, _EDGE), st.floats(-_EDGE, _EDGE),
+                                 st.floats(-np.pi, np.pi), st.integers(0, 3))
+
+
+@settings(max_examples=20, deadline=None)
+@given(_reachable_near_wall, st.integers(0, 2**16))
+def test_every_action_the_tree_tries_keeps_the_constraints(args, seed):
+    # Near the walls, with widening forced early (k = 3: a node widens from N = 3), every
+    # node of the tree flies an action the bounds rule offers, from its parent's end pose
+    # along its heading, at the stated length, turning within the bounds (or turning back).
+    pose = _pose_near_wall(args)
+    search = BOMCTS(2, 60, settings=ActionBO(widen_k=3.0))
+    gp = belief(seed=seed % 7)
+    root_actions = []
+    result = search.search(Lookahead(gp, 5.0), pose, ACTIONS, np.random.default_rng(seed))
+    root = Node((), pose, 0, None, children=list(result.children))
+    for node in _walk(root):
+        for child in node.children:
+            a = child.action
+            root_actions.append(a)
+            assert a.start == node.pose and child.pose == a.end
+            assert ACTIONS.offers(a) or [c.action.name for c in node.children] == ["turn-back"]
+            assert LO <= a.turn <= HI or a.name == "turn-back"
+            # The mission's margin rule: whatever the tree tries stays in the area.
+            assert np.abs(a.points).max() <= AREA
+    for a in root_actions[:6]:  # quadrature is slow: the first few
+        assert numeric_arc_length(a) == pytest.approx(a.length, abs=1e-6)
+
+
+def test_widening_adds_turns_between_the_five_and_never_repeats_one():
+    gp = belief()
+    pose = Pose(0.0, 0.0, 0.3)
+    search = BOMCTS(3, 300)
+    result = search.search(Lookahead(gp, 5.0), pose, ACTIONS, np.random.default_rng(0))
+    turns = [c.action.turn for c in result.children]
+    # k = 0.5, alpha = 0.5: floor(0.5 sqrt(299)) = 8 children at the root after 300 visits.
+    assert len(turns) == 8
+    assert set(ACTIONS.turns) <= set(turns)  # seeded with the discrete set
+    assert len(set(np.round(turns, 9))) == len(turns)
+    assert all(LO <= t <= HI for t in turns)
+
+
+def _toy_node(turns, means, visits):
+    """A node at the origin whose children flew `turns` with mean returns `means`."""
+    v = Node((), Pose(0.0, 0.0, 0.0), 0, None)
+    for t, m, n in zip(turns, means, visits, strict=True):
+        a = ACTIONS.action_at(v.pose, t)
+        v.children.append(Node((t,), a.end, 1, None, a, 0.0, m * n, n))
+    v.N = int(sum(visits))
+    return v
+
+
+@pytest.mark.parametrize("beta", [0.5, 1.0, 3.0])
+def test_the_acquisitions_argmax_matches_a_brute_force_grid(beta):
+    # The five seeds and one turn proposed earlier; the best returns around -20 degrees.
+    turns = np.radians([-60.0, -30.0, 0.0, 30.0, 60.0, -45.0])
+    means = np.array([1.0, 2.5, 2.2, 0.5, 1.5, 1.2])
+    visits = np.array([3, 9, 6, 2, 4, 2])
+    settings_ = ActionBO(beta=beta)
+    v = _toy_node(turns, means, visits)
+    proposed = BOMCTS(3, 10, settings=settings_).propose(v, ACTIONS)
+    # The oracle: an independent GP (R&W Eq. 2.25-2.26 by explicit inverse) on 20001 turns,
+    # excluding the half cell around each child the proposal never returns to.
+    y = (means - means.mean()) / means.std()
+    def k(a, b):
+        return np.exp(-0.5 * ((a[:, None] - b[None, :]) / settings_.lengthscale) ** 2)
+    Kinv = np.linalg.inv(k(turns, turns) + np.diag(settings_.noise / visits))
+    grid = np.linspace(LO, HI, 20001)
+    Ks = k(grid, turns)
+    sd = np.sqrt(np.maximum(1 - np.einsum("ij,jk,ik->i", Ks, Kinv, Ks), 0))
+    ucb = Ks @ Kinv @ y + beta * sd
+    half = 0.5 * (HI - LO) / (settings_.grid - 1)
+    ucb[np.min(np.abs(grid[:, None] - turns[None, :]), axis=1) <= half] = -np.inf
+    best = grid[np.argmax(ucb)]
+    # An interior maximum, away from the tried turns (with beta = 0 the mean's maximum sits
+    # on the best child, which a proposal never repeats: no test of the search there).
+    assert np.min(np.abs(best - turns)) > 2 * half
+    got = TurnGP(turns, means, visits, settings_).ucb(np.array([proposed.turn]), beta)[0]
+    # The parabolic step leaves O(h^3) of the value (h = 2 degrees): 1e-3 of the range of
+    # the standardised acquisition; and the turn within a tenth of a grid cell.
+    assert got >= ucb.max() - 1e-3
+    assert proposed.turn == pytest.approx(best, abs=0.1 * 2 * half)
+
+
+def test_maximise_ucb_respects_exclusions_and_reports_none_left():
+    gp = TurnGP(np.array([0.0]), np.array([1.0]), np.array([1]), ActionBO())
+    turn, _ = maximise_ucb(gp, 1.0, (LO, HI), 61, [(LO, 0.2)])
+    assert turn > 0.2
+    turn, _ = maximise_ucb(gp, 1.0, (LO, HI), 61, [(LO, HI)])
+    assert np.isnan(turn)
+
+
+@pytest.mark.parametrize("name", ["bopomdp-continuous", "sbo-continuous", "myopic-continuous"])
+@pytest.mark.parametrize("fantasy", ["mean", "sample"])
+def test_continuous_planners_repeat_bit_for_bit(name, fantasy):
+    gp = belief()
+    cfg = PlannerConfig(iterations=150, fantasy=fantasy)
+    runs = []
+    for _ in range(2):
+        planner = make_planner(name, cfg, np.random.default_rng(3), ACTIONS)
+        pose, out = Pose(3.0, 3.5, 0.5), []
+        for _ in range(4):  # four steps, towards the corner: the turn-back rule too
+            d = planner.decide(gp, pose)
+            out.append((d.values, [a.turn for a in d.candidates], d.action.points.tobytes()))
+            pose = d.action.end
+        runs.append(out)
+    assert runs[0] == runs[1]
+
+
+def test_continuous_myopic_is_no_worse_than_the_five_and_finds_the_grid_optimum():
+    gp = belief(seed=4)
+    for pose in (Pose(-1.0, 2.0, -0.7), Pose(1.5, -0.5, 2.2), Pose(0.0, 0.0, 0.0)):
+        d = make_planner("myopic-continuous", PlannerConfig(), np.random.default_rng(0),
+                         ACTIONS).decide(gp, pose)
+        five = make_planner("myopic", PlannerConfig(), np.random.default_rng(0),
+                            ACTIONS).decide(gp, pose)
+        # Its value is Eq. traj_val_belief on the GP itself (the oracle the myopic test uses).
+        chosen = trajectory_reward(gp.posterior(d.action.points), 5.0)
+        assert chosen == pytest.approx(max(d.values), rel=1e-10)
+        assert chosen >= max(five.values) - 1e-12
+        # Against a 0.1 degree grid between the best seed's neighbours (the reward's best
+        # mode lies there unless two modes sit in different cells: not on these poses).
+        grid = [ACTIONS.action_at(pose, t) for t in np.linspace(LO, HI, 1201)]
+        best = max(trajectory_reward(gp.posterior(a.points), 5.0) for a in grid
+                   if ACTIONS.offers(a))
+        # Brent to xatol 1e-4 rad vs a 1.7e-3 rad grid: within 1e-4 of the reward.
+        assert chosen >= best - 1e-4 * abs(best)
+
+
+def test_continuous_planners_come_after_the_papers():
+    names = list(PLANNERS)
+    assert names[:6] == ["random", "explorer", "myopic", "sbo", "bopomdp", "exhaustive"]
+    assert names[6:] == ["bopomdp-continuous", "myopic-continuous", "sbo-continuous"]
