@@ -106,6 +106,14 @@ def _hermite_shape(turn: float) -> np.ndarray:
     return beta / arc_length(beta)
 
 
+def _accepts(violation: np.ndarray, start_violation: float) -> np.ndarray:
+    """The bounds rule on the sample points' violations (..., M), metres: all zero from a
+    start inside the bounds; from outside, never farther out and ending closer in."""
+    if start_violation == 0.0:
+        return np.all(violation == 0.0, axis=-1)
+    return np.all(violation <= start_violation, axis=-1) & (violation[..., -1] < start_violation)
+
+
 @dataclass(frozen=True)
 class Action:
     """One spline from `start`.
@@ -184,6 +192,7 @@ class ActionSet:
                 raise ValueError(f"bounds {self.bounds} leave no room inside margin {self.margin}")
         shapes = [self._local(turn) for turn in self.turns]
         object.__setattr__(self, "_shapes", shapes)
+        object.__setattr__(self, "_grids", {})  # offered_turns' local sample points
         object.__setattr__(self, "_turn_back", {side: self._local(side * np.pi
                                                                   * TURN_BACK_FRACTION)
                                                 for side in (-1, 1)})
@@ -225,10 +234,7 @@ class ActionSet:
     def _acceptable(self, action: Action, start_violation: float) -> bool:
         """Inside the bounds all along; or, from a pose already outside them (after a
         turn-back), never farther out than the start and ending closer in."""
-        v = self._violation(action.points)
-        if start_violation == 0.0:
-            return bool(np.all(v == 0.0))
-        return bool(np.all(v <= start_violation) and v[-1] < start_violation)
+        return bool(_accepts(self._violation(action.points), start_violation))
 
     @property
     def size(self) -> int:
@@ -257,6 +263,19 @@ class ActionSet:
             return self._place(self._shapes[i], pose, i, f"turn{np.degrees(turn):+.0f}", turn)
         return self._place(self._local(turn), pose, CONTINUOUS,
                            f"turn{np.degrees(turn):+.1f}", turn)
+
+    def offered_turns(self, pose: Pose, turns: np.ndarray) -> np.ndarray:
+        """Whether each of `turns` (k,) rad, within turn_bounds, gives an action `offers`
+        accepts from `pose`, (k,) bool, in one vectorised check (a grid's local sample
+        points are built once per set of turns and kept)."""
+        key = tuple(float(t) for t in turns)
+        local = self._grids.get(key)
+        if local is None:
+            local = self._grids[key] = np.stack([self._local(t)[1] for t in key])  # (k, M, 2)
+        c, s = np.cos(pose.heading), np.sin(pose.heading)
+        points = local @ np.array([[c, s], [-s, c]]) + (pose.x, pose.y)
+        v = self._violation(points.reshape(-1, 2)).reshape(len(key), -1)
+        return _accepts(v, float(self._violation(pose.xy[None])[0]))
 
     def offers(self, action: Action) -> bool:
         """Whether `action` keeps the rule of actions(): every sample inside the bounds, or,

@@ -11,8 +11,9 @@ Couetoux et al. 2011). The new child's turn maximises a UCB acquisition
 of a small 1-D GP over the turn fitted to the children's mean returns R_i / N_i
 (standardised; RBF kernel; observation noise noise / N_i, since a mean of N_i noisy returns
 has 1/N_i of their variance). The acquisition is maximised on a grid over the turn bounds,
-refined by a parabolic step in the best grid cell; a turn whose spline the bounds rule
-refuses (ActionSet.offers) is dropped with its cell and the next best cell is tried.
+over the grid points whose splines the bounds rule offers (ActionSet.offered_turns), then
+refined by a parabolic step in the best one's cell; the refined turn's spline is checked
+(ActionSet.offers), the grid point's standing in when it is refused.
 
 Keys name nodes by their turns (not the discrete index), so a rollout's discrete action
 and a tree child of the same turn share their trajectory block.
@@ -38,8 +39,9 @@ class ActionBO:
     noise: observation noise variance of one return, in standardised units (a child of N
         visits gets noise / N). widen_k, widen_alpha: progressive widening, at most
         max(seeds, floor(widen_k N^widen_alpha)) children after N visits.
-    grid: acquisition grid points over the turn bounds. tries: proposals per expansion
-        whose spline the bounds refuse before the node stops widening.
+    grid: acquisition grid points over the turn bounds (the bounds rule is checked on
+        them at once: ActionSet.offered_turns). tries: grid points whose exact spline is
+        refused (float rounding at a wall) before the node stops widening.
     """
 
     lengthscale: float = 0.3
@@ -97,32 +99,26 @@ class TurnGP:
         return mu + beta * sd
 
 
-def maximise_ucb(gp: TurnGP, beta: float, bounds: tuple[float, float], grid: int,
-                 excluded: list[tuple[float, float]] = ()) -> tuple[float, tuple[float, float]]:
-    """argmax of the UCB over [lo, hi] outside the `excluded` intervals: the best point of
-    a `grid`-point grid, refined by the vertex of the parabola through it and its two
-    neighbours (one closed-form step of Brent's parabolic interpolation: the acquisition
-    is smooth over the length scale, ~8 cells of the default grid, so near its maximum it
-    is a parabola to O(h^3); tests/test_bo_mcts.py checks the result against a 20001-point
-    grid). Returns the turn and its cell (a caller that refuses the turn excludes it)."""
-    lo, hi = bounds
-    theta = np.linspace(lo, hi, grid)
-    values = gp.ucb(theta, beta)
-    for a, b in excluded:
-        values[(theta >= a) & (theta <= b)] = -np.inf
+def maximise_ucb(gp: TurnGP, beta: float, theta: np.ndarray,
+                 allowed: np.ndarray) -> tuple[float, int]:
+    """argmax of the UCB over the turns: the best `allowed` point of the grid `theta` (k,),
+    refined by the vertex of the parabola through it and its two neighbours when both are
+    allowed (one closed-form step of Brent's parabolic interpolation: the acquisition is
+    smooth over the length scale, ~8 cells of the default grid, so near its maximum it is a
+    parabola to O(h^3); tests/test_bo_mcts.py checks it against a 20001-point grid).
+    Returns the turn (nan when nothing is allowed) and the grid index it refines."""
+    values = np.where(allowed, gp.ucb(theta, beta), -np.inf)
     i = int(np.argmax(values))
     if not np.isfinite(values[i]):
-        return math.nan, (lo, hi)
-    cell = (float(theta[max(i - 1, 0)]), float(theta[min(i + 1, grid - 1)]))
-    if 0 < i < grid - 1 and np.isfinite(values[i - 1]) and np.isfinite(values[i + 1]):
+        return math.nan, i
+    if 0 < i < len(theta) - 1 and allowed[i - 1] and allowed[i + 1]:
         f0, f1, f2 = values[i - 1], values[i], values[i + 1]
         curvature = f0 - 2.0 * f1 + f2
-        if curvature < 0:  # a maximum: vertex at theta_i + h (f0 - f2) / (2 curvature)
-            h = theta[1] - theta[0]
-            vertex = float(theta[i] + h * 0.5 * (f0 - f2) / curvature)
+        if curvature < 0:  # a maximum, within half a cell of theta_i as f1 >= f0, f2
+            vertex = float(theta[i] + (theta[1] - theta[0]) * 0.5 * (f0 - f2) / curvature)
             if gp.ucb(np.array([vertex]), beta)[0] > f1:
-                return vertex, cell
-    return float(theta[i]), cell
+                return vertex, i
+    return float(theta[i]), i
 
 
 class BOMCTS(MCTS):
@@ -166,17 +162,22 @@ class BOMCTS(MCTS):
                     np.array([ch.R / ch.N for ch in children]),
                     np.array([ch.N for ch in children]), c)
         lo, hi = actions.turn_bounds
+        theta = np.linspace(lo, hi, c.grid)
         # Half a grid cell around each child's turn: never propose a turn already tried.
         half = 0.5 * (hi - lo) / (c.grid - 1)
         tried = gp.turns
-        excluded = [(t - half, t + half) for t in tried]
+        allowed = actions.offered_turns(v.pose, theta) & (
+            np.min(np.abs(theta[:, None] - tried[None, :]), axis=1) > half)
         for _ in range(c.tries):
-            turn, cell = maximise_ucb(gp, c.beta, (lo, hi), c.grid, excluded)
+            turn, i = maximise_ucb(gp, c.beta, theta, allowed)
             if math.isnan(turn):
                 return None
-            if np.min(np.abs(tried - turn)) > half:
-                action = actions.action_at(v.pose, turn)
-                if actions.offers(action):
-                    return action
-            excluded.append(cell)
+            # The grid's own turn is offered (the mask is the bounds rule); the refined
+            # one is checked, and the grid's stands in when it is refused or too close.
+            for t in dict.fromkeys((turn, float(theta[i]))):
+                if np.min(np.abs(tried - t)) > half:
+                    action = actions.action_at(v.pose, t)
+                    if actions.offers(action):
+                        return action
+            allowed[i] = False
         return None

@@ -215,3 +215,12 @@ def test_a_random_walk_of_continuous_turns_never_leaves_the_area(seed):
             a = offered[int(rng.integers(len(offered)))]
         assert np.abs(a.points).max() <= AREA
         pose = a.end
+
+
+@settings(max_examples=60, deadline=None)
+@given(_near_wall)
+def test_the_vectorised_check_of_a_turn_grid_agrees_with_each_action(args):
+    pose = _pose_near_wall(args)
+    turns = np.linspace(_lo, _hi, 61)
+    mask = _CONTINUOUS.offered_turns(pose, turns)
+    assert list(mask) == [_CONTINUOUS.offers(_CONTINUOUS.action_at(pose, t)) for t in turns]

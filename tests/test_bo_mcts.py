@@ -121,12 +121,28 @@ def test_the_acquisitions_argmax_matches_a_brute_force_grid(beta):
     assert proposed.turn == pytest.approx(best, abs=0.1 * 2 * half)
 
 
-def test_maximise_ucb_respects_exclusions_and_reports_none_left():
+def test_maximise_ucb_keeps_to_the_allowed_turns_and_reports_none_left():
     gp = TurnGP(np.array([0.0]), np.array([1.0]), np.array([1]), ActionBO())
-    turn, _ = maximise_ucb(gp, 1.0, (LO, HI), 61, [(LO, 0.2)])
-    assert turn > 0.2
-    turn, _ = maximise_ucb(gp, 1.0, (LO, HI), 61, [(LO, HI)])
+    theta = np.linspace(LO, HI, 61)
+    turn, i = maximise_ucb(gp, 1.0, theta, theta > 0.2)
+    assert turn > 0.2 and theta[i] > 0.2
+    turn, _ = maximise_ucb(gp, 1.0, theta, np.zeros(61, bool))
     assert np.isnan(turn)
+
+
+def test_a_cornered_node_still_widens_inside_its_narrow_offer():
+    # Heading for the east wall near the north-east corner only the sharp left turn of the
+    # five fits, and turns of 48-60 degrees: the node widens within them (up to its cap of
+    # floor(0.5 sqrt(299)) = 8), never proposing a refused one.
+    gp = belief()
+    pose = Pose(3.9, 3.0, 0.6)
+    assert [a.name for a in ACTIONS.actions(pose)] == ["turn+60"]
+    grid = np.linspace(LO, HI, ActionBO().grid)
+    fits = ACTIONS.offered_turns(pose, grid)
+    assert fits.sum() == 6
+    result = BOMCTS(2, 300).search(Lookahead(gp, 5.0), pose, ACTIONS, np.random.default_rng(0))
+    assert len(result.children) == 6
+    assert all(ACTIONS.offers(c.action) for c in result.children)
 
 
 @pytest.mark.parametrize("name", ["bopomdp-continuous", "sbo-continuous", "myopic-continuous"])

@@ -237,3 +237,26 @@ def test_the_recorders_copy_of_the_belief_plots_the_flights_metrics(tmp_path):
             # Same data, same kernel; the copy conditions in other blocks and the grid cache
             # sums its variance terms in another order, so only rounding may differ.
             assert value == pytest.approx(expected[step][name], rel=1e-9, abs=1e-9), (name, step)
+
+
+def test_a_continuous_planners_candidates_are_drawn_however_many(tmp_path):
+    # bopomdp-continuous widens the root past the five (8 children after 300 iterations):
+    # every candidate it tried is one strip, with its own colour and label.
+    from rerun.chunk import RrdReader
+
+    out = tmp_path / "continuous"
+    assert main(["fly", "--link", "kinematic", "--planner", "bopomdp-continuous", "--steps",
+                 "2", "--seed", "4", "--out", str(out), "--quiet"]) == 0
+    rows = []
+    for chunk in RrdReader(str(out / "flight.rrd")).stream():
+        if str(chunk.entity_path) == "/world/candidates":
+            batch = chunk.to_record_batch()
+            rows += zip(*(batch.column(f"LineStrips3D:{c}").to_pylist()
+                          for c in ("strips", "colors", "labels")), strict=True)
+    assert len(rows) == 2
+    for strips, colors, labels in rows:
+        assert len(strips) == len(colors) == len(labels)
+        assert len(set(colors)) > 1 or len(strips) == 1  # coloured by value
+    assert max(len(strips) for strips, _, _ in rows) > 5
+    # Turns between the five are labelled with a tenth of a degree.
+    assert any("." in label for _, _, labels in rows for label in labels)
