@@ -1,12 +1,16 @@
 """Planning time per step: BO-POMDP (MCTS, 300 iterations) at depth 3 and 5, with the
-myopic planner as the baseline in the same run.
+myopic planner as the baseline in the same run, and the continuous BO-POMDP
+(bopomdp-continuous, planner/bo_mcts.py) at depth 3 against the discrete one at the same
+iteration count.
 
 Run: .venv/bin/python benchmarks/bench_planner.py
 For n = 50, 200 and 400 observations (a belief built from a mission-like path of 8-sample
 actions over the 10 m two_pits terrain), it plans 30 steps from poses along the path and
 prints the median and 95th percentile planning time of each planner, and BO-POMDP's median
 as a multiple of myopic's.
-Targets: BO-POMDP depth 3 at n = 400 at most 50 ms median; depth 5 at most 0.5 s.
+Targets: BO-POMDP depth 3 at n = 400 at most 50 ms median; depth 5 at most 0.5 s;
+bopomdp-continuous at depth 3, n = 400, at most 2x the discrete tree's median (the two
+timed step by step in turn, so a change in the machine's load reaches both).
 """
 
 from __future__ import annotations
@@ -50,6 +54,17 @@ def time_planner(name: str, cfg: PlannerConfig, gp, actions, poses) -> np.ndarra
                      for p in poses[-STEPS:]])
 
 
+def time_in_turn(names: tuple[str, ...], cfg: PlannerConfig, gp, actions, poses
+                 ) -> list[np.ndarray]:
+    """Planning times of several planners, each step planned by each in turn."""
+    planners = [make_planner(name, cfg, np.random.default_rng(1), actions) for name in names]
+    for planner in planners:
+        planner.decide(gp, poses[0])  # warm-up
+    times = [[planner.decide(gp, p).planning_time_s for planner in planners]
+             for p in poses[-STEPS:]]
+    return list(np.array(times).T)
+
+
 def main() -> None:
     print(f"{'n':>4} {'planner':<18} {'median (ms)':>12} {'p95 (ms)':>10} {'x myopic':>9}")
     for n in (50, 200, 400):
@@ -63,6 +78,15 @@ def main() -> None:
                              actions, poses)
             print(f"{n:4d} {f'bopomdp depth {depth}':<18} {np.median(t) * 1e3:12.2f} "
                   f"{np.percentile(t, 95) * 1e3:10.2f} {np.median(t) / np.median(base):8.1f}x")
+        discrete, continuous = time_in_turn(("bopomdp", "bopomdp-continuous"),
+                                            PlannerConfig(depth=3, iterations=300), gp,
+                                            actions, poses)
+        for name, t in (("bopomdp depth 3", discrete), ("continuous depth 3", continuous)):
+            print(f"{n:4d} {name:<18} {np.median(t) * 1e3:12.2f} "
+                  f"{np.percentile(t, 95) * 1e3:10.2f} {np.median(t) / np.median(base):8.1f}x")
+        ratio = np.median(continuous) / np.median(discrete)
+        print(f"     bopomdp-continuous / bopomdp at depth 3, 300 iterations, n = {n}: "
+              f"{ratio:.2f}x (target <= 2)")
 
 
 if __name__ == "__main__":

@@ -65,6 +65,23 @@ def test_tracks_each_of_the_five_actions(hills, feedback):
         assert np.linalg.norm(link.true_state().position[:2] - action.end.xy) < 0.15
 
 
+def test_tracks_turns_between_the_five(hills):
+    # The continuous action space (ActionSet.action_at): its sharpest bend, 1.05 1/m at
+    # +-60 degrees over 1 m, needs 1.05 m/s^2 at the 1 m/s cruise speed, well inside the
+    # 4 m/s^2 max_lateral_accel, so every turn is flown at the cruise speed; the same 10 cm
+    # tracking and 15 cm end-point bounds as the five (on the estimate, as a mission flies).
+    aset = ActionSet(length=1.0)
+    link = make_twin_link(hills, ALT, np.random.default_rng(7), ptam_drift=0.0)
+    link.start(Pose(-1.5, -0.5, 0.3), ALT)
+    for degrees in (-53.7, 12.4, 41.3, -60.0):
+        action = aset.action_at(link.pose(), np.radians(degrees))
+        assert link.action_speed(action) == 1.0
+        samples = link.fly(action)
+        assert samples.info.truth.tracking_rms_m < 0.10, (degrees, samples.info)
+        assert np.linalg.norm(link.true_state().position[:2] - action.end.xy) < 0.15
+        assert samples.valid.sum() == len(action.points)  # every reading taken
+
+
 def test_wind_really_perturbs_the_vehicle(hills):
     action = ActionSet(length=1.0).all_actions(Pose(0.0, 0.0, 0.0))[2]
 
