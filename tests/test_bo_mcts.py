@@ -186,3 +186,21 @@ def test_continuous_planners_come_after_the_papers():
     names = list(PLANNERS)
     assert names[:6] == ["random", "explorer", "myopic", "sbo", "bopomdp", "exhaustive"]
     assert names[6:] == ["bopomdp-continuous", "myopic-continuous", "sbo-continuous"]
+
+
+def test_the_commands_take_the_continuous_names(tmp_path, capsys):
+    import json
+
+    from flight.cli import main
+
+    out = tmp_path / "exp"
+    names = "bopomdp,bopomdp-continuous,myopic-continuous,sbo-continuous"
+    assert main(["experiment", "--planners", names, "--trials", "2", "--steps", "3",
+                 "--iterations", "40", "--workers", "1", "--quiet", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["planners"]) == set(names.split(","))
+    assert summary["paired"]["bopomdp_vs_bopomdp-continuous"]["n"] == 2
+    assert main(["fly", "--link", "kinematic", "--planner", "bopomdp-continuos", "--steps",
+                 "1", "--out", str(tmp_path / "fly"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("bopomdp: error:") and "bopomdp-continuous" in err
