@@ -10,6 +10,9 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
 2. Progressive widening (k, alpha): planning time at depth 3, 300 iterations, n = 400,
    as a multiple of the discrete tree's (median over poses, both timed in the same run),
    and the tree's nodes.
+3. Equal planning time: bopomdp-continuous at 100, 130 and 160 iterations against
+   bopomdp at 300, each pose planned by each in turn, at n = 50, 200 and 400 (the
+   experiment's iteration count for the equal-time comparison comes from here).
 """
 
 from __future__ import annotations
@@ -92,6 +95,27 @@ def widening() -> None:
               f"{nodes:5.1f} nodes (discrete {base_nodes:5.1f})")
 
 
+def equal_time() -> None:
+    from planner.planners import PlannerConfig, make_planner
+
+    print("3. bopomdp-continuous at 100 / 130 / 160 iterations, median time as a multiple "
+          "of bopomdp's at 300")
+    for n in (50, 200, 400):
+        gp, actions, poses = mission_belief(n, np.random.default_rng(n))
+        poses = _poses(actions, poses)
+        planners = [make_planner("bopomdp", PlannerConfig(iterations=300),
+                                 np.random.default_rng(1), actions)] + [
+            make_planner("bopomdp-continuous", PlannerConfig(iterations=it),
+                         np.random.default_rng(1), actions) for it in (100, 130, 160)]
+        for p in planners:
+            p.decide(gp, poses[0])  # warm-up
+        t = np.median([[p.decide(gp, q).planning_time_s for p in planners] for q in poses],
+                      axis=0)
+        print(f"   n = {n}: bopomdp {t[0] * 1e3:.0f} ms; continuous "
+              + " / ".join(f"{x:.2f}x" for x in t[1:] / t[0]))
+
+
 if __name__ == "__main__":
     acquisition()
     widening()
+    equal_time()

@@ -73,15 +73,14 @@ def main() -> None:
         base = time_planner("myopic", PlannerConfig(), gp, actions, poses)
         print(f"{n:4d} {'myopic':<18} {np.median(base) * 1e3:12.2f} "
               f"{np.percentile(base, 95) * 1e3:10.2f} {1.0:8.1f}x")
-        for depth in (3, 5):
-            t = time_planner("bopomdp", PlannerConfig(depth=depth, iterations=300), gp,
-                             actions, poses)
-            print(f"{n:4d} {f'bopomdp depth {depth}':<18} {np.median(t) * 1e3:12.2f} "
-                  f"{np.percentile(t, 95) * 1e3:10.2f} {np.median(t) / np.median(base):8.1f}x")
+        # Depth 3 timed in turn with the continuous tree at the same iteration count.
         discrete, continuous = time_in_turn(("bopomdp", "bopomdp-continuous"),
                                             PlannerConfig(depth=3, iterations=300), gp,
                                             actions, poses)
-        for name, t in (("bopomdp depth 3", discrete), ("continuous depth 3", continuous)):
+        deep = time_planner("bopomdp", PlannerConfig(depth=5, iterations=300), gp, actions,
+                            poses)
+        for name, t in (("bopomdp depth 3", discrete), ("continuous depth 3", continuous),
+                        ("bopomdp depth 5", deep)):
             print(f"{n:4d} {name:<18} {np.median(t) * 1e3:12.2f} "
                   f"{np.percentile(t, 95) * 1e3:10.2f} {np.median(t) / np.median(base):8.1f}x")
         ratio = np.median(continuous) / np.median(discrete)
