@@ -27,6 +27,8 @@ SHARED = ("seed", "terrain", "terrain_size", "terrain_scale", "steps", "kappa", 
 
 
 def load(run: Path, planner: str):
+    if not (run / RESULTS_FILE).is_file():  # ResultsLog would create it: read only
+        raise SystemExit(f"paired_runs: error: {run} holds no experiment results")
     log = ResultsLog(run / RESULTS_FILE)
     log.close()
     results = [from_record(rec) for (_, name, _), rec in sorted(log.finished.items())
