@@ -152,8 +152,9 @@ class BOMCTS(MCTS):
         return action
 
     def propose(self, v: Node, actions: ActionSet) -> Action | None:
-        """The offered action maximising the UCB over `v`'s children, or None (a node whose
-        only offer is the turn-back, or `tries` refused turns)."""
+        """The offered action maximising the UCB over `v`'s children, or None: a node whose
+        only offer is the turn-back, whose offered grid turns are all tried, or whose best
+        `tries` were refused."""
         children = v.children
         if any(ch.action.index == -1 for ch in children):
             return None  # cornered: the turn-back is the node's only action
