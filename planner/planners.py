@@ -154,19 +154,17 @@ class TreePlanner(_Base):
 
     name = "bopomdp"
     kind = "bopomdp"
+    tree_search = MCTS  # the tree search over the action set (BOMCTS widens it by BO)
 
     def _choose(self, belief, pose, actions):
         c = self.config
         look = Lookahead(self._root(belief, pose, actions, c.depth), c.kappa, self.kind,
                          c.sigma, c.fantasy, c.units)
-        result = self._search().search(look, pose, actions, self.rng)
+        tree = self.tree_search(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
+        result = tree.search(look, pose, actions, self.rng)
         children = list(result.children)
         index = next(i for i, ch in enumerate(children) if ch.action is result.action)
         return [ch.action for ch in children], [ch.R for ch in children], index
-
-    def _search(self) -> MCTS:
-        c = self.config
-        return MCTS(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
 
 
 class SBOPlanner(TreePlanner):
@@ -180,10 +178,7 @@ class ContinuousTreePlanner(TreePlanner):
     """BO-POMDP over the continuous turn: MCTS whose nodes widen by BO (planner/bo_mcts.py)."""
 
     name = "bopomdp-continuous"
-
-    def _search(self) -> MCTS:
-        c = self.config
-        return BOMCTS(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
+    tree_search = BOMCTS
 
 
 class ContinuousSBOPlanner(ContinuousTreePlanner):
