@@ -50,8 +50,9 @@ class TwinConfig:
     ramp_accel: peak acceleration of the speed ramp from rest, m/s^2 (> 0).
     max_lateral_accel: an action whose sharpest bend needs more centripetal acceleration at
         the cruise speed is flown slower (still at constant speed), m/s^2 (> 0). 4 m/s^2 (a
-        22 degree bank) lets the five 1 m actions fly at 1 m/s (their peak is 3.5 m/s^2)
-        and slows the turn-back U-turn to ~0.89 m/s.
+        22 degree bank) lets every 1 m action fly at 1 m/s: the +-60 degree turns need
+        1.05 m/s^2 and the turn-back U-turn (curvature up to 3.31 1/m) 3.31 m/s^2; above
+        1.1 m/s the U-turn is slowed, above 1.95 m/s the +-60 degree turns too.
     settle_time: hover after `start` before the first action, s (>= 0).
     hold_time: duration of `hold()`, s (>= 0).
     land_speed: descent rate of `land()`, m/s (> 0).
