@@ -134,12 +134,17 @@ class MyopicPlanner(_Base):
     kind = "bopomdp"
 
     def _choose(self, belief, pose, actions):
+        _, offered, values = self._score_offered(belief, pose, actions, lambda a: a.index)
+        return offered, values, int(np.argmax(values))
+
+    def _score_offered(self, belief, pose, actions, key):
+        """(the one-step Lookahead, the offered actions, Eq. traj_val_belief of each); `key`
+        names an action's block in the Lookahead's cache."""
         look = Lookahead(self._root(belief, pose, actions, 1), self.config.kappa, self.kind,
                          self.config.sigma, "mean", self.config.units)
         offered = actions.actions(pose)
-        blocks = look.blocks([(a.index,) for a in offered], [a.points for a in offered])
-        values = [look.step(look.root, b, extend=False)[0] for b in blocks]
-        return offered, values, int(np.argmax(values))
+        blocks = look.blocks([(key(a),) for a in offered], [a.points for a in offered])
+        return look, offered, [look.step(look.root, b, extend=False)[0] for b in blocks]
 
 
 class ExplorerPlanner(MyopicPlanner):
@@ -197,11 +202,7 @@ class ContinuousMyopicPlanner(MyopicPlanner):
     name = "myopic-continuous"
 
     def _choose(self, belief, pose, actions):
-        look = Lookahead(self._root(belief, pose, actions, 1), self.config.kappa, self.kind,
-                         self.config.sigma, "mean", self.config.units)
-        offered = actions.actions(pose)
-        blocks = look.blocks([(a.turn,) for a in offered], [a.points for a in offered])
-        values = [look.step(look.root, b, extend=False)[0] for b in blocks]
+        look, offered, values = self._score_offered(belief, pose, actions, lambda a: a.turn)
         best = int(np.argmax(values))
         if offered[best].index == -1:  # cornered: the turn-back is the only action
             return offered, values, best
