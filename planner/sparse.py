@@ -26,8 +26,10 @@ default), whose spectrum decays fast: the map is the exact GP's to 0.02 % in RMS
 quarter length scale (tests/test_sparse.py) and wants a finer grid. VFE and FITC make the
 same map there; VFE is the mission's (flight/mission/build.py), a bound on the exact marginal
 likelihood that does not, as FITC can, read data as input-dependent noise (Bauer et al.
-2016). A new kernel (a refit) lays a new grid and sums the statistics again over every
-reading: O(n M^2), the one cost here that grows with n.
+2016). A new kernel (a refit) lays a new grid; the statistics are summed again over the
+readings while there are at most REFIT_RESUM of them, and past that carried over from the
+old grid through its inducing values in O(M^3) (`SparseGP._project`), so a refit's cost
+does not grow with n, unless the length scale falls below what the readings' grid resolved.
 """
 
 from __future__ import annotations
@@ -49,6 +51,26 @@ SPARSE_METHODS = ("vfe", "fitc")
 # makes the RBF's Kuu numerically singular; 1e-6 adds at most 1e-6 k(0) to Q's error.
 KUU_JITTER = 1e-6
 _CHUNK = 4096  # readings per block of the sums, so K(Z, X) stays M x 4096
+# A refit sums the statistics again over at most this many readings (O(2,000 M^2), 0.3 s
+# at M = 441); past them it projects them from the old grid (SparseGP._project).
+REFIT_RESUM = 2000
+# The shortest new grid step, relative to the coarsest the readings' information passed
+# through, that a projection may carry it to (a 10 % shorter length scale: benchmarks/
+# bench_refit.py measures the error); a finer one is summed again.
+PROJECT_SHRINK = 0.9
+
+
+def grid_shape(bounds: tuple[float, float, float, float], lengthscale: float,
+               spacing: float, max_inducing: int) -> tuple[int, int]:
+    """(nx, ny) of `inducing_grid`: points a side at `spacing` length scales, or fewer
+    (5 % wider steps) to stay within max_inducing points."""
+    x0, x1, y0, y1 = bounds
+    h = spacing * lengthscale
+    while True:
+        nx, ny = math.ceil((x1 - x0) / h) + 1, math.ceil((y1 - y0) / h) + 1
+        if nx * ny <= max_inducing:
+            return nx, ny
+        h *= 1.05
 
 
 def inducing_grid(bounds: tuple[float, float, float, float], lengthscale: float,
@@ -56,14 +78,15 @@ def inducing_grid(bounds: tuple[float, float, float, float], lengthscale: float,
     """A regular grid over bounds (x0, x1, y0, y1), metres, at `spacing` length scales (or
     wider, to stay within max_inducing points), edges included: (M, 2)."""
     x0, x1, y0, y1 = bounds
-    h = spacing * lengthscale
-    while True:
-        nx, ny = math.ceil((x1 - x0) / h) + 1, math.ceil((y1 - y0) / h) + 1
-        if nx * ny <= max_inducing:
-            break
-        h *= 1.05
+    nx, ny = grid_shape(bounds, lengthscale, spacing, max_inducing)
     gx, gy = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny))
     return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def grid_step(bounds: tuple[float, float, float, float], shape: tuple[int, int]) -> float:
+    """The larger of a grid's two steps, metres."""
+    x0, x1, y0, y1 = bounds
+    return max((x1 - x0) / (shape[0] - 1), (y1 - y0) / (shape[1] - 1))
 
 
 class SparseGP:
@@ -74,12 +97,15 @@ class SparseGP:
     bounds: (x0, x1, y0, y1), metres: the area the inducing grid covers.
     method: "vfe" or "fitc". spacing: grid spacing in length scales (> 0).
     max_inducing: the most inducing points (the memory bound: ~3 M^2 doubles).
+    refit_resum: a new kernel sums the statistics again over at most this many readings,
+        and projects them beyond (set_hyperparameters).
     """
 
     def __init__(self, kernel: Kernel, bounds: tuple[float, float, float, float],
                  noise_var: float = 1e-4, prior_mean: float = 0.0, method: str = "vfe",
                  spacing: float = 0.5, max_inducing: int = 1600, jitter_max: float = 1e-4,
-                 prior_slope: tuple[float, float] = (0.0, 0.0)) -> None:
+                 prior_slope: tuple[float, float] = (0.0, 0.0),
+                 refit_resum: int = REFIT_RESUM) -> None:
         if method not in SPARSE_METHODS:
             raise ValueError(f"sparse method must be one of {', '.join(SPARSE_METHODS)}, "
                              f"got {method!r}")
@@ -99,24 +125,58 @@ class SparseGP:
         self._Xs, self._ys = np.zeros((256, 2)), np.zeros(256)
         self._n = 0
         self.epoch = 0
-        self._set_kernel(kernel, float(noise_var))
+        self.refit_resum = int(refit_resum)
+        self.last_refit = ""  # how the last new kernel was adopted: "summed" or "projected"
+        self._lay_grid(kernel, float(noise_var))
+        self._resum()
 
     # --- statistics ---------------------------------------------------------------------
-    def _set_kernel(self, kernel: Kernel, noise_var: float) -> None:
+    def _lay_grid(self, kernel: Kernel, noise_var: float) -> None:
+        """The kernel's inducing grid and Lu^-1; the statistics are left to the caller."""
         self.kernel, self.noise_var = kernel, noise_var
         ls = float(np.min(np.atleast_1d(kernel.lengthscale)))
+        shape = grid_shape(self.bounds, ls, self.spacing, self.max_inducing)
         self.Z = inducing_grid(self.bounds, ls, self.spacing, self.max_inducing)
+        self.grid_step = grid_step(self.bounds, shape)
         M = len(self.Z)
         Kuu = kernel(self.Z) + KUU_JITTER * kernel.variance * np.eye(M)
         Lu = jittered_cholesky(Kuu, kernel.variance, self.jitter_max, f" (Kuu, M = {M})")
         self._Lu_inv = scipy.linalg.solve_triangular(Lu, np.eye(M), lower=True)
+        self._derived = None
+
+    def _resum(self) -> None:
+        """The statistics summed over every reading under the current grid: O(n M^2)."""
+        M = len(self.Z)
         self._G = np.zeros((M, M))  # Phi Lambda^-1 Phi^T
         self._P = np.zeros((M, 4))  # Phi Lambda^-1 [y, H], H = [1, x1, x2]
         self._T = np.zeros((4, 4))  # [y, H]^T Lambda^-1 [y, H]
         self._derived = None
+        # The coarsest grid the readings' information has passed through (see _project).
+        self._summary_step = self.grid_step
         for i in range(0, self._n, _CHUNK):
             self._accumulate(self._Xs[i:i + _CHUNK][: self._n - i],
                              self._ys[i:i + _CHUNK][: self._n - i])
+
+    def _project(self, Z_old: np.ndarray, Lu_inv_old: np.ndarray, noise_old: float) -> None:
+        """Carry the statistics to the current grid through the old inducing values
+        a = f(Z_old), in O(M^3) at any n. Under VFE the readings enter the old model only
+        through their likelihood on a, exp(-1/2 v^T G v + v^T c), v = Lu_old^-1 a; the new
+        model gives a = K'(Z_old, Z') K'uu^-1 u' (its own projection, Bui et al. 2017,
+        "Streaming sparse GP approximations", with the old data's likelihood kept as is), so
+        with C = Lu'^-1 K'(Z', Z_old) Lu_old^-T:  G' = r C G C^T, P' = r C P, T' = r T, the
+        noise change r = s2_old / s2_new exact (Lambda = s2 I). It is the re-summed map's
+        while the old grid resolves the new kernel (its step no coarser than the new one):
+        a new length scale 10 % shorter moves the map's mean by under 0.02 predictive std,
+        30 % shorter by 0.24 (benchmarks/bench_refit.py), so set_hyperparameters projects
+        only within PROJECT_SHRINK of the coarsest grid the readings have passed through."""
+        C = self._Lu_inv @ self.kernel(self.Z, Z_old) @ Lu_inv_old.T
+        r = noise_old / self.noise_var
+        G = r * (C @ self._G @ C.T)
+        self._G = 0.5 * (G + G.T)
+        self._P = r * (C @ self._P)
+        self._T = r * self._T
+        self._summary_step = max(self._summary_step, self.grid_step)
+        self._derived = None
 
     def _accumulate(self, X: np.ndarray, y: np.ndarray) -> None:
         Phi = self._Lu_inv @ self.kernel(self.Z, X)  # (M, m)
@@ -261,14 +321,26 @@ class SparseGP:
         return float(b[0]), b[1:].copy()
 
     def set_hyperparameters(self, kernel: Kernel, noise_var: float) -> bool:
-        """Adopt a new kernel and noise variance: a new grid, the statistics summed again
-        (O(n M^2)) only if they differ. Returns whether they were rebuilt."""
+        """Adopt a new kernel and noise variance, if they differ (returns whether they did):
+        a new grid, and the statistics summed again over every reading while there are at
+        most `refit_resum` of them (a bounded O(refit_resum M^2)), else projected from the
+        old grid in O(M^3) (`_project`; VFE only: FITC's Lambda depends on the kernel at each
+        reading), unless the new grid is finer than PROJECT_SHRINK of the coarsest the
+        readings passed through, which only a re-sum can resolve. `last_refit` says which."""
         if kernel == self.kernel and float(noise_var) == self.noise_var:
             return False
         if not (np.isfinite(noise_var) and noise_var > 0):
             raise ValueError(f"a sparse GP needs noise_var > 0, got {noise_var}")
         self.epoch += 1
-        self._set_kernel(kernel, float(noise_var))
+        Z_old, Lu_inv_old, noise_old = self.Z, self._Lu_inv, self.noise_var
+        self._lay_grid(kernel, float(noise_var))
+        if (self.method == "vfe" and self._n > self.refit_resum
+                and self.grid_step >= PROJECT_SHRINK * self._summary_step):
+            self._project(Z_old, Lu_inv_old, noise_old)
+            self.last_refit = "projected"
+        else:
+            self._resum()
+            self.last_refit = "summed"
         return True
 
     @contextlib.contextmanager
