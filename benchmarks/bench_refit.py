@@ -1,13 +1,15 @@
 """What a refit of the sparse map costs as the readings grow, and what its bounds cost the map.
 
 Run: .venv/bin/python benchmarks/bench_refit.py [--sizes 400,4000,12800,100000]
-     [--full-n 2000]
+     [--full-n 2000] [--parts 1,2,3]
 On `hills` (10 x 10 m), n readings along a mission-like path (mission_data.py, 5 cm noise),
 the mission's priors and "bayes" mean (planner.hyper, flight.mission.build.hyper_priors).
 
-1. Cost. The sparse map (VFE) is built with the configured kernel and fitted once, as a
-   mission's first fit; then one more action's 8 readings arrive and it refits, warm-started
-   (the mission's steady state, every `refit_every` steps). Printed: that refit's wall time
+1. Cost. The sparse map (VFE) is built with the configured kernel and fitted once, its
+   statistics summed again (a mission's first fits, which move the kernel most, come while
+   n is small, where the map sums them); then one more action's 8 readings arrive and it
+   refits, warm-started (the mission's steady state, every `refit_every` steps). Printed:
+   that refit's wall time
    (the optimiser on its 400-reading subset plus adopting the kernel) with the map's bounded
    adoption (planner.sparse: summed again up to REFIT_RESUM readings, projected beyond) and
    with every reading summed again (refit_resum = n, the old rule), their ratios to n = 400,
@@ -38,7 +40,7 @@ from planner.gp import GaussianProcess, GPNumericalError  # noqa: E402
 from planner.hyper import fit_hyperparameters  # noqa: E402
 from planner.kernels import RBF  # noqa: E402
 from planner.metrics import rmse  # noqa: E402
-from planner.sparse import SparseGP  # noqa: E402
+from planner.sparse import REFIT_RESUM, SparseGP  # noqa: E402
 from twin.models.terrain_gen import make_terrain  # noqa: E402
 
 CONFIG = MissionConfig()
@@ -57,12 +59,13 @@ def refit_cost(terrain, sizes: list[int]) -> None:
     for n in sizes:
         X, y, _ = mission_readings(terrain, n + 8, np.random.default_rng(1))
         times, maps = {}, {}
-        for rule, resum in (("bounded", None), ("summed", n + 8)):
-            kw = {} if resum is None else {"refit_resum": resum}
+        for rule in ("bounded", "summed"):
             b = SparseGP(RBF(CONFIG.kernel_variance, CONFIG.lengthscale), terrain.bounds,
-                         CONFIG.gp_noise_var, CONFIG.prior_mean, **kw)
+                         CONFIG.gp_noise_var, CONFIG.prior_mean, refit_resum=n + 8)
             b.add(X[:n], y[:n])
-            fit(b)
+            fit(b)  # summed: a mission's large early changes come while n is small
+            if rule == "bounded":
+                b.refit_resum = REFIT_RESUM
             b.add(X[n:], y[n:])
             t0 = time.perf_counter()
             result = fit(b)
@@ -131,14 +134,19 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--sizes", default="400,4000,12800,100000")
     parser.add_argument("--full-n", type=int, default=2000)
+    parser.add_argument("--parts", default="1,2,3")
     args = parser.parse_args()
+    parts = args.parts.split(",")
     terrain = make_terrain("hills", np.random.default_rng(0))
-    print("1. a warm-started refit of the sparse map")
-    refit_cost(terrain, [int(s) for s in args.sizes.split(",")])
-    print(f"\n2. the exact GP's fit on 400 readings against all {args.full_n}")
-    subset_against_full(terrain, args.full_n)
-    print("\n3. projected from the 1 m grid against summed again")
-    projection_error(terrain)
+    if "1" in parts:
+        print("1. a warm-started refit of the sparse map")
+        refit_cost(terrain, [int(s) for s in args.sizes.split(",")])
+    if "2" in parts:
+        print(f"\n2. the exact GP's fit on 400 readings against all {args.full_n}")
+        subset_against_full(terrain, args.full_n)
+    if "3" in parts:
+        print("\n3. projected from the 1 m grid against summed again")
+        projection_error(terrain)
 
 
 if __name__ == "__main__":

@@ -186,6 +186,12 @@ class GaussianProcess:
             self._alpha = self.W.T @ self.beta
         return self._alpha
 
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the factor and the stored observations (their capacity)."""
+        return int(sum(a.nbytes for a in (self._W, self._X, self._y, self._beta, self._wy,
+                                           self._wh, self._logdiag)))
+
     def factor(self) -> Factor:
         """The observations, W = L^-1 and alpha: the exact posterior as a `Factor`."""
         return Factor(self.X, self.W, self.alpha)
@@ -422,6 +428,11 @@ class PosteriorCache:
             K, V = np.zeros((cap, len(self.points))), np.zeros((cap, len(self.points)))
             K[: self._n], V[: self._n] = self._K[: self._n], self._V[: self._n]
             self._K, self._V = K, V
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the cached rows k(X, P) and W k(X, P) (their capacity)."""
+        return int(self._K.nbytes + self._V.nbytes + self._sumsq.nbytes)
 
     def posterior(self) -> Posterior:
         """Mean and variance at the points (grad_mean is NaN: not tracked)."""

@@ -242,6 +242,19 @@ class SparseGP:
             arrays += list(self._derived)
         return int(sum(a.nbytes for a in arrays))
 
+    def statistics_copy(self) -> SparseGP:
+        """A copy holding this map's statistics and none of its readings (n = 0): the rerun
+        viewer's copy (flight.output.recorder), which follows the map by `add` and draws its
+        posterior in O(M^2) memory. Its mean model and refits would see no readings, so it
+        is not a belief to fly."""
+        other = SparseGP.__new__(SparseGP)
+        other.__dict__.update(self.__dict__)
+        other._Xs, other._ys, other._n = np.zeros((256, 2)), np.zeros(256), 0
+        other._G, other._P, other._T = self._G.copy(), self._P.copy(), self._T.copy()
+        other.prior_slope = self.prior_slope.copy()
+        other._derived = None  # O(M^3) to rebuild: not worth its 2 M^2 doubles in a pipe
+        return other
+
     def cholesky(self, S: np.ndarray) -> np.ndarray:
         return jittered_cholesky(S, self.kernel.variance, self.jitter_max, f" (n = {self._n})")
 

@@ -260,3 +260,75 @@ def test_a_continuous_planners_candidates_are_drawn_however_many(tmp_path):
     assert max(len(strips) for strips, _, _ in rows) > 5
     # Turns between the five are labelled with a tenth of a degree.
     assert any("." in label for _, _, labels in rows for label in labels)
+
+
+def _belief_copies(path):
+    """Per step: (belief_kind, copy_bytes) the recorder's child logged with world/belief."""
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for chunk in RrdReader(str(path)).stream():
+        if str(chunk.entity_path) == "/world/belief":
+            batch = chunk.to_record_batch()
+            for step, kind, size in zip(batch.column("step").to_pylist(),
+                                        batch.column("belief_kind").to_pylist(),
+                                        batch.column("copy_bytes").to_pylist(), strict=True):
+                out[int(step)] = (kind[0], int(size[0]))
+    return out
+
+
+def test_a_dense_sparse_map_is_drawn_from_a_sparse_copy_of_bounded_memory(tmp_path):
+    # 100 steps of 64 readings (6,400): an exact copy would hold a 6,400^2 factor (330 MB)
+    # and its grid cache; the sparse copy holds the map's M x M statistics and the readings
+    # since its last reset. Refits on the way: summed again (n <= refit_resum) and
+    # projected (past it), and a learned prior mean every step.
+    from planner.kernels import RBF
+    from planner.metrics import rmse
+    from planner.sparse import SparseGP, inducing_grid
+    from twin.models.terrain_gen import make_terrain
+
+    terrain = make_terrain("hills", np.random.default_rng(0))
+    rng = np.random.default_rng(2)
+    gp = SparseGP(RBF(0.25, 1.0), terrain.bounds, 0.0025, refit_resum=2000)
+    path = tmp_path / "dense.rrd"
+    n_grid = 30
+    rec = FlightRecorder(VizConfig("file", path=path, grid=n_grid))
+    gx, gy = np.meshgrid(np.linspace(*terrain.x_range, n_grid),
+                         np.linspace(*terrain.y_range, n_grid))
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    expected, refits = {}, []
+    for step in range(1, 101):
+        X = rng.uniform(-4.5, 4.5, (64, 2))
+        gp.add(X, terrain.height(X) + rng.normal(0.0, 0.05, 64))
+        if step % 20 == 0:  # a refit: length scale 1.05, 1.1, ... (never finer)
+            gp.set_hyperparameters(RBF(0.25, 1.0 + step / 400), 0.0025 * (1 + step / 100))
+            refits.append(gp.last_refit)
+        gp.set_prior_mean(0.01 * step, (0.001 * step, 0.0))
+        rec.belief(step, terrain, gp)
+        expected[step] = rmse(gp.posterior(pts, grad=False).mean, terrain.height(pts))
+    rec.close()
+    assert refits == ["summed", "projected", "projected", "projected", "projected"]
+    got = _scalar_series(path, "/plots/rmse")
+    for step, value in got.items():
+        # The copy starts from the map's own statistics and adds the same readings in the
+        # same blocks: only the pickling round trip lies between, which is exact.
+        assert value == pytest.approx(expected[step], rel=1e-9), step
+    copies = _belief_copies(path)
+    assert sorted(copies) == list(range(1, 101))
+    assert {kind for kind, _ in copies.values()} == {"sparse"}
+    M = len(inducing_grid(terrain.bounds, 1.0, gp.spacing, gp.max_inducing))  # the most
+    # (the length scales only grow). The copy's bound: G, Lu^-1, B^-1 and W (4 M^2
+    # doubles), P, T, Z and the readings since its last reset (a refit: at most 20 steps
+    # of 64, in storage that doubles).
+    bound = 8 * (4 * M * M + 6 * M + 16) + 24 * 2 * 20 * 64
+    assert max(size for _, size in copies.values()) <= bound
+    assert bound < 8 * gp.n**2 / 20  # a twentieth of the exact copy's factor alone
+
+
+def test_a_sparse_flight_records_a_sparse_copy(tmp_path):
+    out = tmp_path / "run"
+    assert main(["fly", "--link", "kinematic", "--belief", "sparse", "--samples-per-action",
+                 "64", "--steps", "6", "--seed", "4", "--out", str(out), "--quiet"]) == 0
+    copies = _belief_copies(out / "flight.rrd")
+    assert sorted(copies) == list(range(1, 7))
+    assert {kind for kind, _ in copies.values()} == {"sparse"}

@@ -29,6 +29,7 @@ import numpy as np
 
 from flight.lifeline import sigint_ignored
 from flight.output.rerun_logger import child_main
+from planner.sparse import SparseGP
 
 MODES = ("file", "spawn", "connect", "off")
 STATUS_POLL_S = 0.1  # how often a call looks at what the child reported
@@ -247,10 +248,12 @@ class FlightRecorder:
     def belief(self, step: int, terrain, gp) -> None:
         """The belief mean as a surface coloured by std, std and |error| as images, and RMSE,
         WRMSE and MNLL (planner.metrics) on the same grid. The child keeps its own copy of
-        the belief, so this sends only the observations added since the last step (all of
-        them, with the hyper-parameters, when the copy must start again, by the rule of
-        planner.gp.PosteriorCache: another GP, or its `epoch` changed by a refit or a
-        truncate): the flight's thread does no grid query at all."""
+        the belief, of the flight's kind, so this sends only the observations added since the
+        last step; when the copy must start again (by the rule of planner.gp.PosteriorCache:
+        another belief, or its `epoch` changed by a refit or a truncate) an exact GP's copy
+        gets the hyper-parameters and every observation, a sparse map's its statistics
+        (SparseGP.statistics_copy: O(M^2), whatever the readings). The flight's thread does
+        no grid query at all."""
         if not self.enabled:
             return
         if not self._grid_sent:
@@ -264,10 +267,13 @@ class FlightRecorder:
         held = self._copy
         current = (held is not None and held[0] is gp and held[1] == gp.epoch
                    and gp.n >= held[2])
-        if not current:
-            self._call("belief_reset", gp.kernel, gp.noise_var, gp.prior_mean,
-                       gp.jitter_max)
-        k = held[2] if current else 0
+        sparse = isinstance(gp, SparseGP)
+        if not current and sparse:
+            self._call("belief_reset", "sparse", gp.statistics_copy())
+        elif not current:
+            self._call("belief_reset", "exact",
+                       (gp.kernel, gp.noise_var, gp.prior_mean, gp.jitter_max))
+        k = held[2] if current else (gp.n if sparse else 0)
         self._call("belief", int(step), np.array(gp.X[k:]), np.array(gp.y[k:]),
                    float(gp.prior_mean), np.array(gp.prior_slope))
         self._copy = (gp, gp.epoch, gp.n)

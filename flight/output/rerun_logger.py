@@ -9,7 +9,8 @@ crash) or on SIGTERM, so the recording is complete in every case.
 
 Entity paths (all in the ENU world frame, metres):
   world/terrain            ground truth, a static mesh coloured by height
-  world/belief             the belief mean as a surface, coloured by its std (per step)
+  world/belief             the belief mean as a surface, coloured by its std (per step),
+                           with the viewer copy's kind and bytes (belief_kind, copy_bytes)
   world/north              static arrows off the area's north-west corner: N and E
   world/vehicle/true       the true body pose (twin only) with the body as a box
   world/vehicle/estimate   the estimated body pose
@@ -177,14 +178,29 @@ class RerunLogger:
             radii=0.0, labels=[f"{lo + t * (hi - lo):.2g}" for t in ticks],
             colors=[[0, 0, 0]], show_labels=True))
 
-    def belief_reset(self, kernel, noise_var: float, prior_mean: float,
-                     jitter_max: float) -> None:
-        """Start this process's copy of the flight's belief, empty, from its hyper-parameters
-        (at the first step, or when the flight's belief was refitted or rewritten)."""
+    def belief_reset(self, kind: str, state) -> None:
+        """Start this process's copy of the flight's belief (at the first step, or when the
+        flight's belief was refitted or rewritten), of the flight's kind: "exact", an empty
+        exact GP from state = (kernel, noise_var, prior_mean, jitter_max), drawn through a
+        PosteriorCache on the grid; "sparse", state the map's statistics_copy() (its M x M
+        statistics, no readings), queried whole each step, so the copy's memory is the
+        map's bound, not the n x n factor an exact copy of a dense flight would need."""
         from planner.gp import GaussianProcess, PosteriorCache
 
-        self._gp = GaussianProcess(kernel, noise_var, prior_mean, jitter_max)
-        self._cache = PosteriorCache(self._gp, self._grid[2])
+        if kind == "sparse":
+            self._gp, self._cache = state, None
+        elif kind == "exact":
+            self._gp = GaussianProcess(*state)
+            self._cache = PosteriorCache(self._gp, self._grid[2])
+        else:
+            raise ValueError(f"not a belief kind: {kind!r}")
+        self._belief_kind = kind
+
+    @property
+    def copy_bytes(self) -> int:
+        """Bytes held by this process's copy of the belief (and its grid cache)."""
+        cache = 0 if self._cache is None else self._cache.memory_bytes
+        return int(self._gp.memory_bytes + cache)
 
     def belief(self, step: int, X: np.ndarray, y: np.ndarray, prior_mean: float = 0.0,
                prior_slope: tuple[float, float] = (0.0, 0.0)) -> None:
@@ -201,7 +217,8 @@ class RerunLogger:
         self._gp.add(X, y)
         xs, ys, pts, truth, grad_truth = self._grid
         n = len(xs)
-        post = self._cache.posterior()
+        post = (self._gp.posterior(pts, grad=False) if self._cache is None
+                else self._cache.posterior())
         std = post.std.reshape(n, n)
         error = np.abs(post.mean - truth).reshape(n, n)
         if self._error_hi is None:  # the error of the belief before it saw much: fixed, so
@@ -210,15 +227,18 @@ class RerunLogger:
         vertices = np.column_stack([pts, post.mean])
         std_rgb = _colormap(std, 0.0, std_hi, MAPS["std"])
         colours = std_rgb.reshape(-1, 3)
+        # The copy's kind and size ride along (the selection panel shows them; tests read
+        # them back).
+        copy = rr.AnyValues(belief_kind=self._belief_kind, copy_bytes=self.copy_bytes)
         if not self._belief_faces_logged:
             _, faces = grid_mesh(xs, ys, std)
             self._rec.log("world/belief", rr.Mesh3D(vertex_positions=vertices,
                                                     triangle_indices=faces,
-                                                    vertex_colors=colours))
+                                                    vertex_colors=colours), copy)
             self._belief_faces_logged = True
         else:  # the triangles never change: update the vertices and colours alone
             self._rec.log("world/belief", rr.Mesh3D.from_fields(vertex_positions=vertices,
-                                                                vertex_colors=colours))
+                                                                vertex_colors=colours), copy)
         self._rec.log("maps/std/image", rr.Image(std_rgb))
         self._rec.log("maps/error/image",
                       rr.Image(_colormap(error, 0.0, self._error_hi, MAPS["error"])))
