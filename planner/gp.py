@@ -101,7 +101,36 @@ def check_finite(name: str, a: np.ndarray) -> None:
         raise ValueError(f"{name}{list(idx)} is {a[idx]}, must be finite")
 
 
-class GaussianProcess:
+class StoredReadings:
+    """The readings a belief keeps, as read-only views: the first `_n` rows of its
+    preallocated `_X` (capacity, 2), metres, and `_y` (capacity,) (GaussianProcess here,
+    planner.sparse.SparseGP)."""
+
+    _X: np.ndarray
+    _y: np.ndarray
+    _n: int
+
+    @property
+    def n(self) -> int:
+        """Number of observations held."""
+        return self._n
+
+    @property
+    def X(self) -> np.ndarray:
+        """Observation inputs, metres, shape (n, 2) (a read-only view)."""
+        v = self._X[: self._n]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def y(self) -> np.ndarray:
+        """Observed values, shape (n,) (a read-only view)."""
+        v = self._y[: self._n]
+        v.flags.writeable = False
+        return v
+
+
+class GaussianProcess(StoredReadings):
     """A GP over 2-D inputs with Gaussian observation noise and a planar prior mean.
 
     kernel: the covariance function.
@@ -149,25 +178,6 @@ class GaussianProcess:
         self._wy, self._wh = wy, wh
         self._logdiag = np.zeros(capacity) if n == 0 else np.concatenate(
             [self._logdiag[:n], np.zeros(capacity - n)])
-
-    @property
-    def n(self) -> int:
-        """Number of observations held."""
-        return self._n
-
-    @property
-    def X(self) -> np.ndarray:
-        """Observation inputs, metres, shape (n, 2) (a read-only view)."""
-        v = self._X[: self._n]
-        v.flags.writeable = False
-        return v
-
-    @property
-    def y(self) -> np.ndarray:
-        """Observed values, shape (n,) (a read-only view)."""
-        v = self._y[: self._n]
-        v.flags.writeable = False
-        return v
 
     @property
     def W(self) -> np.ndarray:

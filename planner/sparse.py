@@ -43,7 +43,14 @@ import scipy.linalg
 import scipy.linalg.blas
 import scipy.linalg.lapack
 
-from planner.gp import Factor, GPNumericalError, Posterior, check_finite, jittered_cholesky
+from planner.gp import (
+    Factor,
+    GPNumericalError,
+    Posterior,
+    StoredReadings,
+    check_finite,
+    jittered_cholesky,
+)
 from planner.kernels import Kernel
 
 SPARSE_METHODS = ("vfe", "fitc")
@@ -89,7 +96,7 @@ def grid_step(bounds: tuple[float, float, float, float], shape: tuple[int, int])
     return max((x1 - x0) / (shape[0] - 1), (y1 - y0) / (shape[1] - 1))
 
 
-class SparseGP:
+class SparseGP(StoredReadings):
     """A sparse GP belief (VFE or FITC) over 2-D inputs with the exact GP's interface
     (posterior, add, fantasy, factor, the prior mean and refits; planner/gp.py).
 
@@ -122,7 +129,7 @@ class SparseGP:
         self.jitter_max = float(jitter_max)
         self.prior_mean = float(prior_mean)
         self.prior_slope = np.array(prior_slope, dtype=float)
-        self._Xs, self._ys = np.zeros((256, 2)), np.zeros(256)
+        self._X, self._y = np.zeros((256, 2)), np.zeros(256)
         self._n = 0
         self.epoch = 0
         self.refit_resum = int(refit_resum)
@@ -154,8 +161,8 @@ class SparseGP:
         # The coarsest grid the readings' information has passed through (see _project).
         self._summary_step = self.grid_step
         for i in range(0, self._n, _CHUNK):
-            self._accumulate(self._Xs[i:i + _CHUNK][: self._n - i],
-                             self._ys[i:i + _CHUNK][: self._n - i])
+            self._accumulate(self._X[i:i + _CHUNK][: self._n - i],
+                             self._y[i:i + _CHUNK][: self._n - i])
 
     def _project(self, Z_old: np.ndarray, Lu_inv_old: np.ndarray, noise_old: float) -> None:
         """Carry the statistics to the current grid through the old inducing values
@@ -219,25 +226,9 @@ class SparseGP:
 
     # --- the exact GP's interface -------------------------------------------------------
     @property
-    def n(self) -> int:
-        return self._n
-
-    @property
-    def X(self) -> np.ndarray:
-        v = self._Xs[: self._n]
-        v.flags.writeable = False
-        return v
-
-    @property
-    def y(self) -> np.ndarray:
-        v = self._ys[: self._n]
-        v.flags.writeable = False
-        return v
-
-    @property
     def memory_bytes(self) -> int:
         """Bytes held by the statistics, the derived factor and the stored readings."""
-        arrays = [self._G, self._P, self._T, self._Lu_inv, self.Z, self._Xs, self._ys]
+        arrays = [self._G, self._P, self._T, self._Lu_inv, self.Z, self._X, self._y]
         if self._derived is not None:
             arrays += list(self._derived)
         return int(sum(a.nbytes for a in arrays))
@@ -249,7 +240,7 @@ class SparseGP:
         is not a belief to fly."""
         other = SparseGP.__new__(SparseGP)
         other.__dict__.update(self.__dict__)
-        other._Xs, other._ys, other._n = np.zeros((256, 2)), np.zeros(256), 0
+        other._X, other._y, other._n = np.zeros((256, 2)), np.zeros(256), 0
         other._G, other._P, other._T = self._G.copy(), self._P.copy(), self._T.copy()
         other.prior_slope = self.prior_slope.copy()
         other._derived = None  # O(M^3) to rebuild: not worth its 2 M^2 doubles in a pipe
@@ -272,12 +263,12 @@ class SparseGP:
         m, n = len(y), self._n
         if m == 0:
             return
-        if n + m > len(self._ys):
-            cap = max(2 * len(self._ys), n + m)
+        if n + m > len(self._y):
+            cap = max(2 * len(self._y), n + m)
             Xs, ys = np.zeros((cap, 2)), np.zeros(cap)
-            Xs[:n], ys[:n] = self._Xs[:n], self._ys[:n]
-            self._Xs, self._ys = Xs, ys
-        self._Xs[n:n + m], self._ys[n:n + m] = X, y
+            Xs[:n], ys[:n] = self._X[:n], self._y[:n]
+            self._X, self._y = Xs, ys
+        self._X[n:n + m], self._y[n:n + m] = X, y
         self._n = n + m
         for i in range(0, m, _CHUNK):  # bounded temporaries: K(Z, X) is M x chunk
             self._accumulate(X[i:i + _CHUNK], y[i:i + _CHUNK])
