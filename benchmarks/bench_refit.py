@@ -1,7 +1,7 @@
 """What a refit of the sparse map costs as the readings grow, and what its bounds cost the map.
 
 Run: .venv/bin/python benchmarks/bench_refit.py [--sizes 400,4000,12800,100000]
-     [--full-n 2000] [--parts 1,2,3]
+     [--full-n 2000] [--parts 1,2,3,4]
 On `hills` (10 x 10 m), n readings along a mission-like path (mission_data.py, 5 cm noise),
 the mission's priors and "bayes" mean (planner.hyper, flight.mission.build.hyper_priors).
 
@@ -20,6 +20,8 @@ the mission's priors and "bayes" mean (planner.hyper, flight.mission.build.hyper
    1 m, projected to another length scale, against the same map summed again there (n =
    4,000): the largest mean difference in predictive stds, the largest relative variance
    difference, and both maps' RMSE.
+4. Projections in a row: 40 refits at n = 12,800, each projected, the kernel moving by a
+   few per cent each time, against the map summed again at the same kernel.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from flight.mission.config import MissionConfig  # noqa: E402
 from planner.gp import GaussianProcess, GPNumericalError  # noqa: E402
 from planner.hyper import fit_hyperparameters  # noqa: E402
 from planner.kernels import RBF  # noqa: E402
-from planner.metrics import rmse  # noqa: E402
+from planner.metrics import mnll, rmse  # noqa: E402
 from planner.sparse import REFIT_RESUM, SparseGP  # noqa: E402
 from twin.models.terrain_gen import make_terrain  # noqa: E402
 
@@ -130,11 +132,35 @@ def projection_error(terrain, n: int = 4000) -> None:
               f"{rmse(q.mean, f):12.4f}", flush=True)
 
 
+def repeated_projections(terrain, n: int = 12800, refits: int = 40) -> None:
+    """Refits in a row, each projected (refit_resum = 0), the kernel and noise moving by 3 %
+    (log sd) each time around a fitted value, against the map summed again at that kernel:
+    does the projection's error add up?"""
+    X, y, _ = mission_readings(terrain, n, np.random.default_rng(1))
+    xg = terrain.grid(CONFIG.grid)
+    f = terrain.height(xg)
+    b = SparseGP(RBF(0.18, 1.6), terrain.bounds, 0.0025, refit_resum=0)
+    b.add(X, y)
+    rng = np.random.default_rng(3)
+    print(f"{'refits':>7} {'adopted':>10} {'RMSE bounded':>13} {'RMSE summed':>12} "
+          f"{'MNLL bounded':>13} {'MNLL summed':>12}")
+    for i in range(1, refits + 1):
+        k = RBF(0.18 * np.exp(rng.normal(0, 0.03)), 1.6 * np.exp(rng.normal(0, 0.03)))
+        s2 = 0.0025 * np.exp(rng.normal(0, 0.03))
+        b.set_hyperparameters(k, s2)
+        if i % 10 == 0:
+            fresh = SparseGP(k, terrain.bounds, s2)
+            fresh.add(X, y)
+            p, q = b.posterior(xg, grad=False), fresh.posterior(xg, grad=False)
+            print(f"{i:7d} {b.last_refit:>10} {rmse(p.mean, f):13.4f} {rmse(q.mean, f):12.4f} "
+                  f"{mnll(p.mean, p.var, f):13.3f} {mnll(q.mean, q.var, f):12.3f}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--sizes", default="400,4000,12800,100000")
     parser.add_argument("--full-n", type=int, default=2000)
-    parser.add_argument("--parts", default="1,2,3")
+    parser.add_argument("--parts", default="1,2,3,4")
     args = parser.parse_args()
     parts = args.parts.split(",")
     terrain = make_terrain("hills", np.random.default_rng(0))
@@ -147,6 +173,9 @@ def main() -> None:
     if "3" in parts:
         print("\n3. projected from the 1 m grid against summed again")
         projection_error(terrain)
+    if "4" in parts:
+        print("\n4. projected refits in a row (n = 12,800)")
+        repeated_projections(terrain)
 
 
 if __name__ == "__main__":
