@@ -51,7 +51,9 @@ from planner.gp import (
     check_finite,
     jittered_cholesky,
 )
+from planner.inducing import COVER_TOL, Lattice
 from planner.kernels import Kernel
+from planner.local import screening_radius
 
 SPARSE_METHODS = ("vfe", "fitc")
 # Diagonal jitter on Kuu relative to the kernel variance: a grid at half a length scale
@@ -138,21 +140,85 @@ class SparseGP(StoredReadings):
         self._resum()
 
     # --- statistics ---------------------------------------------------------------------
-    def _lay_grid(self, kernel: Kernel, noise_var: float) -> None:
-        """The kernel's inducing grid and Lu^-1; the statistics are left to the caller."""
+    def _lay_grid(self, kernel: Kernel, noise_var: float, keep: Lattice | None = None,
+                  kept: np.ndarray | None = None, step: float | None = None) -> None:
+        """The kernel's lattice (`spacing` length scales, or `step` metres) and its points
+        within the cover radius of the readings (planner.inducing), plus those of the
+        lattice `keep` set in `kept`, carried over; steps 5 % wider until at most
+        max_inducing points are needed. Lu^-1 with them; the statistics are the caller's."""
         self.kernel, self.noise_var = kernel, noise_var
         ls = float(np.min(np.atleast_1d(kernel.lengthscale)))
-        shape = grid_shape(self.bounds, ls, self.spacing, self.max_inducing)
-        self.Z = inducing_grid(self.bounds, ls, self.spacing, self.max_inducing)
-        self.grid_step = grid_step(self.bounds, shape)
+        self.cover_radius = screening_radius(kernel, COVER_TOL)
+        h = self.spacing * ls if step is None else step
+        while True:
+            lattice = Lattice.at(self.bounds, h)
+            mask = lattice.cover(self.X, self.cover_radius)
+            if keep is not None:
+                mask |= lattice.resample(kept, keep)
+            if np.count_nonzero(mask) <= self.max_inducing:
+                break
+            h *= 1.05
+        self.lattice, self._mask, self._lattice_h = lattice, mask, h
+        self.grid_step = lattice.step
+        self.Z = lattice.points(mask)
         M = len(self.Z)
         Kuu = kernel(self.Z) + KUU_JITTER * kernel.variance * np.eye(M)
         Lu = jittered_cholesky(Kuu, kernel.variance, self.jitter_max, f" (Kuu, M = {M})")
         self._Lu_inv = scipy.linalg.solve_triangular(Lu, np.eye(M), lower=True)
         self._derived = None
 
-    def _resum(self) -> None:
-        """The statistics summed over every reading under the current grid: O(n M^2)."""
+    def _grow(self, X: np.ndarray) -> None:
+        """Inducing points for new readings X (already stored): the lattice points within
+        the cover radius of X not yet used are appended (`_extend`); past max_inducing the
+        lattice is laid again, wider, over every reading and every point used so far, and
+        the statistics projected onto it (a coarser grid: `_project` is accurate there)."""
+        new = self.lattice.cover(X, self.cover_radius) & ~self._mask
+        count = int(np.count_nonzero(new))
+        if count == 0:
+            return
+        if len(self.Z) + count <= self.max_inducing:
+            if self.method == "vfe":
+                self._extend(self.lattice.points(new))
+                self._mask = self._mask | new
+            else:  # FITC's Lambda_i moves with every new point: sum again
+                self._lay_grid(self.kernel, self.noise_var, self.lattice, self._mask,
+                               step=self._lattice_h)
+                self._resum(upto=self._n - len(X))
+            return
+        self.epoch += 1  # the grid is replaced, not grown: copies start again
+        Z_old, Lu_inv_old = self.Z, self._Lu_inv
+        self._lay_grid(self.kernel, self.noise_var, self.lattice, self._mask | new,
+                       step=1.05 * self._lattice_h)
+        if self.method == "vfe":
+            self._project(Z_old, Lu_inv_old, self.noise_var)
+        else:
+            self._resum(upto=self._n - len(X))
+
+    def _extend(self, Zn: np.ndarray) -> None:
+        """Append inducing points Zn (m, 2), farther than the cover radius from every
+        reading so far, in O(M^2 m): Lu grows by a block, [[Lu, 0], [L21, L22]] (L21 =
+        K(Zn, Z) Lu^-T, L22 L22^T = K(Zn) - L21 L21^T), and a reading x so far gets the new
+        Phi rows L22^-1 Cov(f(Zn), f(x) | f(Z)): taken as 0 (G' = [[G, 0], [0, 0]],
+        P' = [P; 0]), as x is uncorrelated with Zn to COVER_TOL and the points between
+        screen it further (planner/local.py; tests/test_sparse.py measures the error)."""
+        k, m, M = self.kernel, len(Zn), len(self.Z)
+        L21 = (self._Lu_inv @ k(self.Z, Zn)).T
+        K22 = k(Zn) + KUU_JITTER * k.variance * np.eye(m)
+        L22 = jittered_cholesky(K22 - L21 @ L21.T, k.variance, self.jitter_max,
+                                f" (Kuu, M = {M + m})")
+        L22_inv = scipy.linalg.solve_triangular(L22, np.eye(m), lower=True)
+        self._Lu_inv = np.block([[self._Lu_inv, np.zeros((M, m))],
+                                 [-L22_inv @ L21 @ self._Lu_inv, L22_inv]])
+        G = np.zeros((M + m, M + m))
+        G[:M, :M] = self._G
+        self._G = G
+        self._P = np.vstack([self._P, np.zeros((m, 4))])
+        self.Z = np.vstack([self.Z, Zn])
+        self._derived = None
+
+    def _resum(self, upto: int | None = None) -> None:
+        """The statistics summed over the first `upto` readings (all by default) under the
+        current grid: O(n M^2)."""
         M = len(self.Z)
         self._G = np.zeros((M, M))  # Phi Lambda^-1 Phi^T
         self._P = np.zeros((M, 4))  # Phi Lambda^-1 [y, H], H = [1, x1, x2]
@@ -160,9 +226,9 @@ class SparseGP(StoredReadings):
         self._derived = None
         # The coarsest grid the readings' information has passed through (see _project).
         self._summary_step = self.grid_step
-        for i in range(0, self._n, _CHUNK):
-            self._accumulate(self._X[i:i + _CHUNK][: self._n - i],
-                             self._y[i:i + _CHUNK][: self._n - i])
+        n = self._n if upto is None else upto
+        for i in range(0, n, _CHUNK):
+            self._accumulate(self._X[i:min(i + _CHUNK, n)], self._y[i:min(i + _CHUNK, n)])
 
     def _project(self, Z_old: np.ndarray, Lu_inv_old: np.ndarray, noise_old: float) -> None:
         """Carry the statistics to the current grid through the old inducing values
@@ -201,6 +267,8 @@ class SparseGP(StoredReadings):
         """(B^-1, W), computed once per change of the data or kernel: O(M^3), by LAPACK's
         potrf/potri (B^-1 from its factor, a third of two triangular solves' work) and
         BLAS's trmm for the triangular product R^T Lu^-1."""
+        if self._derived is None and len(self.Z) == 0:  # no readings, no points: the prior
+            self._derived = (np.zeros((0, 0)), np.zeros((0, 0)))
         if self._derived is None:
             M = len(self.Z)
             LB, info = scipy.linalg.lapack.dpotrf(np.eye(M) + self._G, lower=1, clean=1)
@@ -228,7 +296,8 @@ class SparseGP(StoredReadings):
     @property
     def memory_bytes(self) -> int:
         """Bytes held by the statistics, the derived factor and the stored readings."""
-        arrays = [self._G, self._P, self._T, self._Lu_inv, self.Z, self._X, self._y]
+        arrays = [self._G, self._P, self._T, self._Lu_inv, self.Z, self._X, self._y,
+                  self._mask]
         if self._derived is not None:
             arrays += list(self._derived)
         return int(sum(a.nbytes for a in arrays))
@@ -243,6 +312,7 @@ class SparseGP(StoredReadings):
         other._X, other._y, other._n = np.zeros((256, 2)), np.zeros(256), 0
         other._G, other._P, other._T = self._G.copy(), self._P.copy(), self._T.copy()
         other.prior_slope = self.prior_slope.copy()
+        other._mask = self._mask.copy()
         other._derived = None  # O(M^3) to rebuild: not worth its 2 M^2 doubles in a pipe
         return other
 
@@ -270,6 +340,7 @@ class SparseGP(StoredReadings):
             self._X, self._y = Xs, ys
         self._X[n:n + m], self._y[n:n + m] = X, y
         self._n = n + m
+        self._grow(X)
         for i in range(0, m, _CHUNK):  # bounded temporaries: K(Z, X) is M x chunk
             self._accumulate(X[i:i + _CHUNK], y[i:i + _CHUNK])
 
@@ -359,10 +430,14 @@ class SparseGP(StoredReadings):
             if rng is not None:
                 cov = self.covariance(X, X) + self.noise_var * np.eye(len(X))
                 y = y + self.cholesky(0.5 * (cov + cov.T)) @ rng.standard_normal(len(X))
-        saved = (self._n, self._G.copy(), self._P.copy(), self._T.copy(), self._derived)
+        saved = (self._n, self._G.copy(), self._P.copy(), self._T.copy(), self._derived,
+                 self.Z, self._Lu_inv, self.lattice, self._mask, self.grid_step,
+                 self._summary_step, self._lattice_h)
         self.add(X, y)
         try:
             yield np.asarray(y)
         finally:
-            self._n, self._G, self._P, self._T, self._derived = saved
+            (self._n, self._G, self._P, self._T, self._derived, self.Z, self._Lu_inv,
+             self.lattice, self._mask, self.grid_step, self._summary_step,
+             self._lattice_h) = saved
             self.epoch += 1

@@ -169,3 +169,88 @@ def test_a_refit_of_the_sparse_map_fits_on_a_bounded_subset():
     assert b.kernel == fit.kernel and b.n == 1200
     # The data: unit-amplitude sines at 5 cm noise; the fit finds a noise near 0.05^2.
     assert 0.5 * NOISE < b.noise_var < 2 * NOISE
+
+
+def test_a_refit_past_refit_resum_projects_and_sums_no_reading(monkeypatch):
+    rng = np.random.default_rng(7)
+    X, y = data(rng, 1200)
+    b = sparse(RBF(1.0, 1.0), X, y, refit_resum=1000)
+    summed = []
+    monkeypatch.setattr(b, "_accumulate", lambda X, y: summed.append(len(y)))
+    k2 = RBF(0.8, 1.2)  # a longer length scale: the old grid resolves it
+    assert b.set_hyperparameters(k2, 0.003) and b.last_refit == "projected"
+    assert summed == []  # O(M^3): no reading was summed again
+    monkeypatch.undo()
+    fresh = SparseGP(k2, BOUNDS, 0.003, prior_mean=0.3)
+    fresh.add(X, y)
+    Q = rng.uniform(-2.8, 2.8, (100, 2))
+    p, q = b.posterior(Q), fresh.posterior(Q)
+    # The projected map against the one summed again at the new kernel: bench_refit.py
+    # measures 0.007 of the predictive std (mean) and 1 % (variance) for a 1.5x length
+    # scale on 4,000 readings; 3x margins.
+    std = np.sqrt(q.var + 0.003)
+    assert np.max(np.abs(p.mean - q.mean) / std) < 0.02
+    assert np.max(np.abs(p.var - q.var) / q.var) < 0.03
+    # A much shorter length scale than the readings' grid resolved is summed again,
+    # and is then the fresh map's.
+    k3 = RBF(0.8, 0.7)
+    assert b.set_hyperparameters(k3, 0.003) and b.last_refit == "summed"
+    fresh = SparseGP(k3, BOUNDS, 0.003, prior_mean=0.3)
+    fresh.add(X, y)
+    np.testing.assert_allclose(b.posterior(Q).mean, fresh.posterior(Q).mean, atol=1e-9)
+    # Below refit_resum readings every refit sums them again (the map of small flights).
+    small = sparse(RBF(1.0, 1.0), X[:500], y[:500], refit_resum=1000)
+    assert small.set_hyperparameters(k2, 0.003) and small.last_refit == "summed"
+
+
+def test_a_short_length_scale_keeps_half_a_length_scale_where_the_readings_are():
+    # Length scale 0.25 m on a 10 x 10 m area: a grid over all of it at half a length
+    # scale would need 6,561 points, past the 1,600 cap (the old grid widened to 1.04 length
+    # scales there, and erred by 0.57 predictive std against the exact GP on these readings).
+    # Readings in a 3 x 3 m patch, 8 at a time as a mission adds them, want only the points
+    # within the cover radius of some reading.
+    rng = np.random.default_rng(0)
+    area, k = (-5.0, 5.0, -5.0, 5.0), RBF(0.2, 0.25)
+    t = np.linspace(0, 6 * np.pi, 320)
+    X = np.column_stack([1.4 * np.sin(t) + 0.1 * rng.standard_normal(320) - 2,
+                         1.4 * np.sin(0.77 * t + 1) - 1])
+    y = 0.4 * np.sin(X[:, 0] / 0.3) * np.cos(X[:, 1] / 0.4) + 0.05 * rng.standard_normal(320)
+    assert len(inducing_grid(area, 0.25, 0.5, 10**9)) == 6561
+    b = SparseGP(k, area, NOISE)
+    for i in range(0, 320, 8):
+        b.add(X[i:i + 8], y[i:i + 8])
+    assert b.grid_step <= 0.5 * 0.25 and len(b.Z) <= b.max_inducing
+    exact = GaussianProcess(k, NOISE)
+    exact.add(X, y)
+    Q = np.column_stack([rng.uniform(-4, 0, 400), rng.uniform(-3, 1, 400)])
+    a, p = exact.posterior(Q), b.posterior(Q)
+    # Measured 2.6e-4 of the predictive std on the mean and 3.8e-4 on the variance (the
+    # points added as the walk reached new ground take the readings before as uncorrelated
+    # with them, to COVER_TOL): 5x margins.
+    std = np.sqrt(a.var + NOISE)
+    assert np.max(np.abs(a.mean - p.mean) / std) < 1.5e-3
+    assert np.max(np.abs(a.var - p.var) / a.var) < 2e-3
+    # Memory: the M x M arrays of at most max_inducing points, whatever the area.
+    assert b.memory_bytes <= 8 * (4 * 1600**2 + 6 * 1600 + 16) + 24 * 2 * 320 + 10**6
+
+
+def test_a_grid_that_outgrows_its_cap_is_laid_again_wider_and_projected():
+    rng = np.random.default_rng(0)
+    k = RBF(1.0, 0.5)
+    X = np.column_stack([np.linspace(-2.8, 2.8, 400), 2.5 * np.sin(np.linspace(0, 9, 400))])
+    y = 0.3 + np.sin(X[:, 0]) * np.cos(0.7 * X[:, 1]) + 0.05 * rng.standard_normal(400)
+    b = SparseGP(k, BOUNDS, NOISE, max_inducing=300)
+    for i in range(0, 400, 8):
+        b.add(X[i:i + 8], y[i:i + 8])
+        assert len(b.Z) <= 300
+    assert b.epoch > 0 and b.grid_step > 0.5 * 0.5  # laid again, wider
+    fresh = SparseGP(k, BOUNDS, NOISE, max_inducing=300)
+    fresh.add(X, y)
+    assert fresh.grid_step == pytest.approx(b.grid_step)
+    Q = rng.uniform(-2.8, 2.8, (300, 2))
+    p, q = b.posterior(Q), fresh.posterior(Q)
+    # Projected onto coarser grids as it grew, against the map summed on the last one:
+    # measured 0.017 of the predictive std and 0.9 % of the variance; 2x margins.
+    std = np.sqrt(q.var + NOISE)
+    assert np.max(np.abs(p.mean - q.mean) / std) < 0.035
+    assert np.max(np.abs(p.var - q.var) / q.var) < 0.02
