@@ -1,4 +1,4 @@
-"""A map bounded in memory: a sparse GP on a fixed grid of inducing points over the area.
+"""A map bounded in memory: a sparse GP on a grid of inducing points where the readings are.
 
 With inducing values u = f(Z) on M points Z, the data enter only through M x M sufficient
 statistics, so memory is O(M^2 + n) (the readings are kept, three floats each, to refit)
@@ -19,8 +19,12 @@ alpha = Lu^-T B^-1 c, and W = R^T Lu^-1 with R R^T = I - B^-1, so the root covar
 k(P, Q) - (W k(Z, P))^T (W k(Z, Q)) exactly, and fantasies on top of it stay exact Gaussian
 conditioning, as on the exact GP.
 
-The grid spacing is `spacing` length scales (the shortest one), widened if the area would
-need more than `max_inducing` points. Half a length scale suits the RBF kernel (the
+The inducing points are those of a lattice at `spacing` length scales (the shortest one)
+that lie within the kernel's cover radius of some reading (planner/inducing.py), added as
+readings reach new ground (`_extend`, O(M^2) per point), so a short length scale or a large
+area keeps the spacing over the ground flown; if that needs more than `max_inducing`
+points the lattice is laid again 5 % wider (and the statistics projected onto it). Half a
+length scale suits the RBF kernel (the
 default), whose spectrum decays fast: the map is the exact GP's to 0.02 % in RMSE and MNLL
 (benchmarks/bench_belief.py); a rougher Matern kernel leaves ~10 % of the variance at a
 quarter length scale (tests/test_sparse.py) and wants a finer grid. VFE and FITC make the
@@ -69,33 +73,20 @@ REFIT_RESUM = 2000
 PROJECT_SHRINK = 0.9
 
 
-def grid_shape(bounds: tuple[float, float, float, float], lengthscale: float,
-               spacing: float, max_inducing: int) -> tuple[int, int]:
-    """(nx, ny) of `inducing_grid`: points a side at `spacing` length scales, or fewer
-    (5 % wider steps) to stay within max_inducing points."""
+def inducing_grid(bounds: tuple[float, float, float, float], lengthscale: float,
+                  spacing: float, max_inducing: int) -> np.ndarray:
+    """A regular grid over the whole of bounds (x0, x1, y0, y1), metres, at `spacing`
+    length scales (or 5 % steps wider, to stay within max_inducing points), edges included:
+    (M, 2). The map itself uses only the points near its readings (SparseGP)."""
     x0, x1, y0, y1 = bounds
     h = spacing * lengthscale
     while True:
         nx, ny = math.ceil((x1 - x0) / h) + 1, math.ceil((y1 - y0) / h) + 1
         if nx * ny <= max_inducing:
-            return nx, ny
+            break
         h *= 1.05
-
-
-def inducing_grid(bounds: tuple[float, float, float, float], lengthscale: float,
-                  spacing: float, max_inducing: int) -> np.ndarray:
-    """A regular grid over bounds (x0, x1, y0, y1), metres, at `spacing` length scales (or
-    wider, to stay within max_inducing points), edges included: (M, 2)."""
-    x0, x1, y0, y1 = bounds
-    nx, ny = grid_shape(bounds, lengthscale, spacing, max_inducing)
     gx, gy = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny))
     return np.column_stack([gx.ravel(), gy.ravel()])
-
-
-def grid_step(bounds: tuple[float, float, float, float], shape: tuple[int, int]) -> float:
-    """The larger of a grid's two steps, metres."""
-    x0, x1, y0, y1 = bounds
-    return max((x1 - x0) / (shape[0] - 1), (y1 - y0) / (shape[1] - 1))
 
 
 class SparseGP(StoredReadings):
@@ -103,9 +94,9 @@ class SparseGP(StoredReadings):
     (posterior, add, fantasy, factor, the prior mean and refits; planner/gp.py).
 
     kernel, noise_var, prior_mean, prior_slope, jitter_max: as GaussianProcess.
-    bounds: (x0, x1, y0, y1), metres: the area the inducing grid covers.
-    method: "vfe" or "fitc". spacing: grid spacing in length scales (> 0).
-    max_inducing: the most inducing points (the memory bound: ~3 M^2 doubles).
+    bounds: (x0, x1, y0, y1), metres: the area the inducing lattice covers.
+    method: "vfe" or "fitc". spacing: lattice spacing in length scales (> 0).
+    max_inducing: the most inducing points (the memory bound: ~4 M^2 doubles).
     refit_resum: a new kernel sums the statistics again over at most this many readings,
         and projects them beyond (set_hyperparameters).
     """
