@@ -23,11 +23,11 @@ The inducing points are those of a lattice at `spacing` length scales (the short
 that lie within the kernel's cover radius of some reading (planner/inducing.py), added as
 readings reach new ground (`_extend`, O(M^2) per point), so a short length scale or a large
 area keeps the spacing over the ground flown; if that needs more than `max_inducing`
-points the lattice is laid again 5 % wider (and the statistics projected onto it). Half a
-length scale suits the RBF kernel (the
-default), whose spectrum decays fast: the map is the exact GP's to 0.02 % in RMSE and MNLL
-(benchmarks/bench_belief.py); a rougher Matern kernel leaves ~10 % of the variance at a
-quarter length scale (tests/test_sparse.py) and wants a finer grid. VFE and FITC make the
+points the lattice is laid again 5 % wider (and the statistics projected onto it). Half
+a length scale suits the RBF kernel (the default), whose spectrum decays fast: the map is
+the exact GP's to 0.02 % in RMSE and MNLL (benchmarks/bench_belief.py); a rougher Matern
+kernel leaves ~10 % of the variance at a quarter length scale (tests/test_sparse.py) and
+wants a finer grid. VFE and FITC make the
 same map there; VFE is the mission's (flight/mission/build.py), a bound on the exact marginal
 likelihood that does not, as FITC can, read data as input-dependent noise (Bauer et al.
 2016). A new kernel (a refit) lays a new grid; the statistics are summed again over the
