@@ -101,7 +101,36 @@ def check_finite(name: str, a: np.ndarray) -> None:
         raise ValueError(f"{name}{list(idx)} is {a[idx]}, must be finite")
 
 
-class GaussianProcess:
+class StoredReadings:
+    """The readings a belief keeps, as read-only views: the first `_n` rows of its
+    preallocated `_X` (capacity, 2), metres, and `_y` (capacity,) (GaussianProcess here,
+    planner.sparse.SparseGP)."""
+
+    _X: np.ndarray
+    _y: np.ndarray
+    _n: int
+
+    @property
+    def n(self) -> int:
+        """Number of observations held."""
+        return self._n
+
+    @property
+    def X(self) -> np.ndarray:
+        """Observation inputs, metres, shape (n, 2) (a read-only view)."""
+        v = self._X[: self._n]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def y(self) -> np.ndarray:
+        """Observed values, shape (n,) (a read-only view)."""
+        v = self._y[: self._n]
+        v.flags.writeable = False
+        return v
+
+
+class GaussianProcess(StoredReadings):
     """A GP over 2-D inputs with Gaussian observation noise and a planar prior mean.
 
     kernel: the covariance function.
@@ -151,25 +180,6 @@ class GaussianProcess:
             [self._logdiag[:n], np.zeros(capacity - n)])
 
     @property
-    def n(self) -> int:
-        """Number of observations held."""
-        return self._n
-
-    @property
-    def X(self) -> np.ndarray:
-        """Observation inputs, metres, shape (n, 2) (a read-only view)."""
-        v = self._X[: self._n]
-        v.flags.writeable = False
-        return v
-
-    @property
-    def y(self) -> np.ndarray:
-        """Observed values, shape (n,) (a read-only view)."""
-        v = self._y[: self._n]
-        v.flags.writeable = False
-        return v
-
-    @property
     def W(self) -> np.ndarray:
         """L^-1, the inverse Cholesky factor of K + noise_var I, shape (n, n) (a view)."""
         return self._W[: self._n, : self._n]
@@ -185,6 +195,12 @@ class GaussianProcess:
         if self._alpha is None:
             self._alpha = self.W.T @ self.beta
         return self._alpha
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the factor and the stored observations (their capacity)."""
+        return int(sum(a.nbytes for a in (self._W, self._X, self._y, self._beta, self._wy,
+                                           self._wh, self._logdiag)))
 
     def factor(self) -> Factor:
         """The observations, W = L^-1 and alpha: the exact posterior as a `Factor`."""
@@ -422,6 +438,11 @@ class PosteriorCache:
             K, V = np.zeros((cap, len(self.points))), np.zeros((cap, len(self.points)))
             K[: self._n], V[: self._n] = self._K[: self._n], self._V[: self._n]
             self._K, self._V = K, V
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the cached rows k(X, P) and W k(X, P) (their capacity)."""
+        return int(self._K.nbytes + self._V.nbytes + self._sumsq.nbytes)
 
     def posterior(self) -> Posterior:
         """Mean and variance at the points (grad_mean is NaN: not tracked)."""
