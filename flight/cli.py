@@ -127,6 +127,9 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
     p.add_argument("--samples-per-action", type=int, default=None, metavar="N",
                    help=f"readings the kinematic link takes along each action, the sensor's "
                         f"rate (default {M.samples_per_action}, the paper's)")
+    p.add_argument("--range-rate-hz", type=float, default=None, metavar="HZ",
+                   help=f"the twin's rangefinder readings a second of flight (default "
+                        f"{M.range_rate_hz:g}; readings an action: its seconds x HZ)")
     p.add_argument("--reward-points", type=int, default=None, metavar="N",
                    help=f"the points of each action the reward sums over (default "
                         f"{M.reward_points}, the paper's)")

@@ -14,13 +14,16 @@ from __future__ import annotations
 from twin.models.terrain_gen import MAX_TERRAIN_NODES
 
 # The exact GP (belief "exact" or "local") holds an n x n factor for n readings (steps x
-# readings an action), allocated in doublings, so 8192 readings hold 512 MiB. The sparse map
+# readings an action: the kinematic link's samples_per_action, the twin's range_rate_hz x an
+# action's seconds), allocated in doublings, so 8192 readings hold 512 MiB. The sparse map
 # holds its inducing points' statistics and 24 bytes a reading: 200,000 readings (the issue's
 # 100,000 twice over) are under 5 MB of readings.
 MAX_READINGS = 8_192
 MAX_READINGS_SPARSE = 200_000
 MAX_STEPS = MAX_READINGS  # actions a flight (at least one reading each)
-MAX_SAMPLES = 1_000  # readings per action
+MAX_SAMPLES = 1_000  # readings (or reward points) per action
+# The twin's rangefinder fires at a physics step (500 Hz): at most one reading a step.
+MAX_RANGE_RATE_HZ = 500.0
 MAX_DEPTH = 10  # MCTS look-ahead: a rollout's fantasy belief grows by depth x samples
 MAX_ITERATIONS = 100_000  # MCTS iterations a decision: one tree node each
 MAX_GRID = 500  # evaluation grid points a side: the final posterior is grid^2 x readings
@@ -35,6 +38,7 @@ LIMITS = (
     ("readings a flight (steps x readings an action), exact belief", MAX_READINGS),
     ("readings a flight, sparse belief", MAX_READINGS_SPARSE),
     ("steps", MAX_STEPS), ("readings or reward points an action", MAX_SAMPLES),
+    ("range_rate_hz (the twin's readings a second)", MAX_RANGE_RATE_HZ),
     ("depth", MAX_DEPTH),
     ("iterations", MAX_ITERATIONS), ("grid points a side", MAX_GRID),
     ("seconds an action (action_length / speed)", MAX_ACTION_S),

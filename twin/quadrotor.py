@@ -100,7 +100,7 @@ FLAT_OPTIONS = {
     "gust_tau": ("wind", "gust_tau"), "drag_area": ("wind", "drag_area"),
     "range_sigma": ("rangefinder", "sigma"), "cone_deg": ("rangefinder", "cone_deg"),
     "dropout": ("rangefinder", "dropout"), "max_range": ("rangefinder", "max_range"),
-    "min_range": ("rangefinder", "min_range"),
+    "min_range": ("rangefinder", "min_range"), "range_rate_hz": ("rangefinder", "rate_hz"),
     "ptam_sigma": ("estimator", "ptam_sigma"), "ptam_delay": ("estimator", "ptam_delay"),
     "ptam_rate": ("estimator", "ptam_rate"), "ptam_drift": ("estimator", "ptam_drift"),
 }
@@ -111,7 +111,8 @@ def twin_config(**options: object) -> TwinConfig:
     settle_time, rangefinder, estimator, wind, gains, feedback, ...); `sensor` = "laser" |
     "ir" (rangefinder preset); or the flat shortcuts of FLAT_OPTIONS: wind=(vx, vy, vz) m/s
     (or one number: blowing towards +x), gust_sigma, gust_tau, drag_area, range_sigma,
-    cone_deg, dropout, min_range, max_range, ptam_sigma, ptam_delay, ptam_rate, ptam_drift.
+    cone_deg, dropout, min_range, max_range, range_rate_hz, ptam_sigma, ptam_delay,
+    ptam_rate, ptam_drift.
     Unknown names raise TypeError."""
     options = dict(options)
     wind = options.get("wind")

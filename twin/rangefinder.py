@@ -29,6 +29,8 @@ class RangefinderConfig:
     n_ring: rays on the cone's edge around the axis (>= 0; ignored for a zero cone).
     min_range, max_range: valid reading limits, m (0 <= min < max).
     dropout: probability that a reading is lost, [0, 1).
+    rate_hz: readings a second of flight, Hz (> 0; 20 Hz, the low end of real downward
+        rangefinders and lidars).
     name: label for logs.
     """
 
@@ -38,6 +40,7 @@ class RangefinderConfig:
     min_range: float = 0.05
     max_range: float = 10.0
     dropout: float = 0.01
+    rate_hz: float = 20.0
     name: str = "laser"
 
     def __post_init__(self) -> None:
@@ -53,6 +56,8 @@ class RangefinderConfig:
                              f"{self.min_range}, {self.max_range}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"rangefinder dropout must be in [0, 1), got {self.dropout}")
+        if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rangefinder rate must be > 0 Hz, got {self.rate_hz}")
 
     @classmethod
     def laser(cls, **overrides: float) -> RangefinderConfig:

@@ -171,6 +171,7 @@ def plan_flight(args, flags: dict[str, Any], signing_key: bytes | None) -> Fligh
     check_altitude(config, terrain)
     link = LinkOptions(kind, signing_key, args.link_timeout)
     check_link(kind, faults)
+    config.check_readings(kind)
     out = Path(args.resume or args.out or ".")
     viz = viz_config(args.rerun, out, resumed=resume is not None)
     guard = MissionGuard(args.time_limit) if args.time_limit is not None else None
@@ -219,6 +220,7 @@ def flight_summary(result: MissionResult, plan: FlightPlan, link: DroneLink,
         **{k: result.metrics[k] for k in ("rmse", "wrmse", "mnll", "prior_rmse", "flat_rmse")},
         "real_time_factor": link.real_time_factor(),
         "planning_time_s": [float(t) for t in result.planning_time_s],
+        **planning_medians(result.planning_time_s),
         "fit_time_s": [float(t) for t in result.fit_time_s],
         "belief": belief_summary(result.belief),
         "steps": int(config.steps),
@@ -238,6 +240,20 @@ def flight_summary(result: MissionResult, plan: FlightPlan, link: DroneLink,
         "wall_time_s": wall_time_s,
         "config": config.to_dict(),
     }
+
+
+PLANNING_WINDOW = 20  # steps at each end of a flight whose planning times are compared
+
+
+def planning_medians(times) -> dict[str, float | None]:
+    """The median planning time of the first and of the last PLANNING_WINDOW steps (wall s;
+    the same steps when fewer than twice that were flown; None before any): whether
+    planning slows as the belief grows."""
+    times = np.asarray(times, dtype=float)
+    if not len(times):
+        return {"planning_median_first_20_s": None, "planning_median_last_20_s": None}
+    return {"planning_median_first_20_s": float(np.median(times[:PLANNING_WINDOW])),
+            "planning_median_last_20_s": float(np.median(times[-PLANNING_WINDOW:]))}
 
 
 def belief_summary(belief) -> dict[str, Any]:

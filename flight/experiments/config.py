@@ -95,6 +95,7 @@ class ExperimentConfig:
         if self.mission is None:
             object.__setattr__(self, "mission", MissionConfig(**EXPERIMENT_DEFAULTS))
         validate(self)
+        self.mission.check_readings(self.link)
 
     @property
     def n_workers(self) -> int:

@@ -2,8 +2,9 @@
 
 Flying one action: the action becomes a `vehicle.reference.SplineReference` at the speed its
 sharpest bend allows, the quadrotor tracks it one control tick at a time, and its
-rangefinder fires when the reference passes each sample point's arc length (at the physics
-step nearest that time). Ground points are computed from the estimated pose and attitude,
+rangefinder fires every 1 / rate_hz seconds of flight (at the physics step nearest that
+time), on a clock that runs on from one action to the next: an action of d seconds yields
+d x rate_hz readings, within one, and a flight of D seconds floor(D x rate_hz). Ground points are computed from the estimated pose and attitude,
 never the true ones; the truth goes only into `FlightInfo.truth` and `true_state()`, for
 diagnostics, metrics and tests.
 """
@@ -22,7 +23,7 @@ from twin.faults import FaultInjector, FaultSpec
 from twin.models.terrain_gen import Terrain
 from twin.quadrotor import EstimatedState, Quadrotor, TwinConfig, twin_config
 from twin.sim import TrueState
-from vehicle.reference import SplineReference, cornering_speed, hold_reference, sample_times
+from vehicle.reference import SplineReference, cornering_speed, hold_reference
 from vehicle.rotations import quat_yaw
 
 
@@ -54,6 +55,7 @@ class TwinLink:
         self._ref_speed = 0.0
         self._hold_target: np.ndarray | None = None
         self._hold_yaw = 0.0
+        self._next_reading = self.reading_period  # flight s from the next action's start
         self.started = False
         self.landed = False
 
@@ -83,6 +85,7 @@ class TwinLink:
         self.quadrotor.place(target, pose.heading)
         self.started, self.landed = True, False
         self._ref_speed = 0.0
+        self._next_reading = self.reading_period
         self._hold_target, self._hold_yaw = target, pose.heading
         self._hover(self.config.settle_time)
 
@@ -92,9 +95,14 @@ class TwinLink:
         p = self.quadrotor.estimator.position
         return Pose(float(p[0]), float(p[1]), quat_yaw(self.quadrotor.attitude_estimate))
 
+    @property
+    def reading_period(self) -> float:
+        """Flight seconds between two rangefinder readings (1 / the sensor's rate_hz)."""
+        return 1.0 / self.config.rangefinder.rate_hz
+
     def fly(self, action: Action) -> RangeSamples:
-        """Fly `action` at the mapping altitude and return the rangefinder samples fired at
-        its sample points' arc lengths.
+        """Fly `action` at the mapping altitude and return the rangefinder readings taken
+        every reading_period seconds of its flight (the module docstring).
 
         Invalid readings keep NaN in z and range_m, and the estimated nadir in xy. info: the
         sim clock, duration and speed, the estimated position, position std and sensor
@@ -105,12 +113,14 @@ class TwinLink:
         c = self.config
         speed = self.action_speed(action)
         ref_gen = SplineReference(action, self.altitude, speed, self._ref_speed, c.ramp_accel)
-        t_samples = sample_times(ref_gen)
-        # The sensor fires at the physics step nearest each sample time (2 ms: 2 mm at
-        # 1 m/s), inside the control tick that contains it.
+        duration = ref_gen.duration
+        t_samples = self._reading_times(duration)
+        # The sensor fires at the physics step nearest each reading's time (2 ms: 2 mm at
+        # 1 m/s), inside the control tick that contains it; the flight lasts to the tick
+        # that holds the action's end.
         phys = np.round(t_samples / self.sim.dt).astype(int)
         ticks, offsets = phys // self.nstep, phys % self.nstep
-        n_ticks = int(ticks.max()) + 1
+        n_ticks = int(round(duration / self.sim.dt)) // self.nstep + 1
         if n_ticks * self.dt > MAX_ACTION_S:  # a sharp bend slows it past the config's check
             raise LinkError(f"an action of {action.length:g} m would last "
                             f"{n_ticks * self.dt:,.0f} s at {speed:.3g} m/s, more than the "
@@ -121,6 +131,17 @@ class TwinLink:
         self._ref_speed = speed
         self._hold_target = None
         return self._samples(flown, speed)
+
+    def _reading_times(self, duration: float) -> np.ndarray:
+        """The times (s since this action's start) of the readings in [0, duration], on the
+        sensor's clock: the first where the last action's clock left it; the clock is moved
+        on to the next action."""
+        period, first = self.reading_period, self._next_reading
+        # 1e-9 s: a reading due at the action's very end (to rounding) is taken in it.
+        n = int(np.floor((duration - first) / period + 1e-9)) + 1 if first <= duration else 0
+        times = first + period * np.arange(n)
+        self._next_reading = (times[-1] + period - duration) if n else first - duration
+        return times
 
     def _samples(self, flown, speed: float) -> RangeSamples:
         """RangeSamples of a twin.quadrotor.ReferenceFlight: ground points from the estimate."""
@@ -246,7 +267,8 @@ def make_twin_link(terrain: Terrain, altitude: float, rng: np.random.Generator,
 def mission_twin_link(terrain: Terrain, config, rng: np.random.Generator,
                       faults: Sequence[FaultSpec] = ()) -> TwinLink:
     """The twin for a mission `config` (flight.mission.config.MissionConfig): the sensor
-    noise and the speed come from the mission (the belief's noise_var defaults to
+    noise, its rate and the speed come from the mission (the belief's noise_var defaults to
     noise_std^2, so the GP knows the sensor it is fed by)."""
     return make_twin_link(terrain, config.altitude, rng, faults=faults,
-                          range_sigma=config.noise_std, speed=config.speed)
+                          range_sigma=config.noise_std, range_rate_hz=config.range_rate_hz,
+                          speed=config.speed)

@@ -7,6 +7,7 @@ key, a wrong type or an out-of-range value is a one-line ConfigError naming the 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from flight.limits import (
     MAX_DEPTH,
     MAX_GRID,
     MAX_ITERATIONS,
+    MAX_RANGE_RATE_HZ,
     MAX_READINGS,
     MAX_READINGS_SPARSE,
     MAX_SAMPLES,
@@ -61,7 +63,7 @@ BELIEFS = ("exact", "local", "sparse")
 MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
 LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
-                  "belief", "samples_per_action", "reward_points")
+                  "belief", "samples_per_action", "reward_points", "range_rate_hz")
 
 
 @dataclass(frozen=True)
@@ -76,11 +78,16 @@ class MissionConfig:
     altitude: flight altitude, metres ENU z; must clear the terrain.
     action_length: arc length of each spline action, metres (> 0; the paper: unit length).
     reward_points: the sample points of each action the reward sums over (Eq.
-        traj_val_belief; > 0; the paper: 8), a planner parameter; the twin's rangefinder
-        also fires at them.
+        traj_val_belief; > 0; the paper: 8), a planner parameter, independent of the
+        sensor's rate.
     samples_per_action: readings the kinematic link takes along each action, at equal
-        arc-length spacing (> 0; the paper: 8): the sensor's rate, independent of the
-        reward's points.
+        arc-length spacing (> 0; the paper: 8): its sensor's rate.
+    range_rate_hz: the twin's rangefinder takes a reading every 1 / range_rate_hz seconds
+        of flight (> 0, at most flight.limits.MAX_RANGE_RATE_HZ; 20 Hz, the low end of
+        real downward rangefinders), so an action of d seconds yields d x range_rate_hz
+        readings, within one; at least one an action (range_rate_hz x action_length /
+        speed >= 1). A MAVLink vehicle sends what its sensor sends; the limits assume
+        this rate for it too.
     margin: how far inside the terrain's edges samples must stay, metres (>= 0).
     kappa: exploration-exploitation weight of Eq. traj_val_belief (>= 0).
     depth: MCTS look-ahead in actions (> 0; the paper: 3).
@@ -125,6 +132,7 @@ class MissionConfig:
     action_length: float = setting(1.0, number(0, strict=True))
     reward_points: int = setting(8, integer(1, high=MAX_SAMPLES))
     samples_per_action: int = setting(8, integer(1, high=MAX_SAMPLES))
+    range_rate_hz: float = setting(20.0, number(0, strict=True))
     margin: float = setting(0.1, number(0))
     kappa: float = setting(10.0, number(0))
     depth: int = setting(3, integer(1, high=MAX_DEPTH))
@@ -164,20 +172,50 @@ class MissionConfig:
                                       f"median {median:g}")
 
     def _check_limits(self) -> None:
-        """ConfigError for sizes past flight.limits that no single key shows."""
-        # The kinematic link reads samples_per_action, the twin at the reward's points.
-        per_action = max(self.samples_per_action, self.reward_points)
+        """ConfigError for sizes past flight.limits that no single key shows (the readings
+        a flight takes depend on its link: check_readings)."""
+        if self.action_length / self.speed > MAX_ACTION_S:
+            raise ConfigError(f"an action of {self.action_length:g} m at {self.speed:g} m/s "
+                              f"lasts {self.action_length / self.speed:,.0f} s, more than "
+                              f"the limit of {MAX_ACTION_S:g} s (flight.limits): raise speed "
+                              f"or shorten action_length")
+        if self.range_rate_hz > MAX_RANGE_RATE_HZ:
+            raise ConfigError(f"range_rate_hz {self.range_rate_hz:g} is more than the limit "
+                              f"of {MAX_RANGE_RATE_HZ:g} Hz (flight.limits)")
+        if self.range_rate_hz * self.action_duration_s < 1:
+            raise ConfigError(f"range_rate_hz {self.range_rate_hz:g} gives less than one "
+                              f"reading an action of {self.action_duration_s:g} s "
+                              f"(action_length / speed): raise it to at least "
+                              f"{1 / self.action_duration_s:g} Hz")
+
+    @property
+    def action_duration_s(self) -> float:
+        """An action's flight time at the cruise speed, s (the twin flies its sharp bends
+        slower, and its first action ramps up from hover: a little more)."""
+        return self.action_length / self.speed
+
+    def readings_per_action(self, link: str) -> int:
+        """The readings one action yields on `link`: the kinematic link's
+        samples_per_action; the twin's (and, assumed, a MAVLink vehicle's) rangefinder
+        range_rate_hz x action_duration_s, rounded up."""
+        if link == "kinematic":
+            return self.samples_per_action
+        return math.ceil(self.range_rate_hz * self.action_duration_s - 1e-9)
+
+    def check_readings(self, link: str) -> None:
+        """ConfigError when the flight's readings (steps x readings_per_action(link)) or
+        an action's pass flight.limits (the belief's: the sparse map takes more)."""
+        per_action = self.readings_per_action(link)
+        if per_action > MAX_SAMPLES:
+            raise ConfigError(f"an action yields {per_action:,} readings on the {link} link, "
+                              f"more than the limit of {MAX_SAMPLES:,} (flight.limits): "
+                              f"lower range_rate_hz or shorten action_length")
         limit = MAX_READINGS_SPARSE if self.belief == "sparse" else MAX_READINGS
         if self.steps * per_action > limit:
             hint = "" if self.belief == "sparse" else ', or use belief = "sparse"'
             raise ConfigError(f"steps x readings an action = {self.steps} x {per_action} "
                               f"readings is more than the {self.belief} belief's limit of "
                               f"{limit:,} (flight.limits): fly fewer steps or readings{hint}")
-        if self.action_length / self.speed > MAX_ACTION_S:
-            raise ConfigError(f"an action of {self.action_length:g} m at {self.speed:g} m/s "
-                              f"lasts {self.action_length / self.speed:,.0f} s, more than "
-                              f"the limit of {MAX_ACTION_S:g} s (flight.limits): raise speed "
-                              f"or shorten action_length")
 
     @property
     def gp_noise_var(self) -> float:
