@@ -18,6 +18,7 @@ from flight.limits import (
     MAX_ITERATIONS,
     MAX_READINGS,
     MAX_READINGS_SPARSE,
+    MAX_SAMPLES,
     MAX_STEPS,
     MAX_TRIALS,
     MAX_WORKERS,
@@ -35,7 +36,7 @@ REFUSED = [
     (FLY, {"iterations": MAX_ITERATIONS + 1}, f"iterations {AT_MOST}"),
     (FLY, {"grid": MAX_GRID + 1}, "grid must be an integer >= 2, at most"),
     (FLY, {"samples_per_action": 2, "steps": MAX_READINGS // 2 + 1}, "readings is more than"),
-    (FLY, {"reward_points": 2, "steps": MAX_READINGS // 2 + 1}, "readings is more than"),
+    (FLY, {"reward_points": MAX_SAMPLES + 1}, f"reward_points {AT_MOST}"),
     (FLY, {"belief": "sparse", "samples_per_action": MAX_READINGS_SPARSE // MAX_STEPS + 1,
            "steps": MAX_STEPS}, "more than the sparse belief's limit"),
     (FLY, {"speed": 0.05, "action_length": MAX_ACTION_S * 0.05 + 0.5}, "more than the limit"),
@@ -43,6 +44,9 @@ REFUSED = [
     (["experiment", "--trials", str(MAX_TRIALS + 1)], {}, f"trials {AT_MOST}"),
     (["experiment", "--workers", str(MAX_WORKERS + 1)], {}, f"workers {AT_MOST}"),
     (["faults", "--seeds", str(MAX_TRIALS + 1)], {}, f"--seeds {AT_MOST}"),
+    (["fly", "--rerun", "off", "--steps", str(MAX_READINGS // 20 + 1)], {},
+     "readings is more than"),  # the twin's 20 readings an action
+    (["fly", "--rerun", "off", "--range-rate-hz", "1000"], {}, "more than the limit of 500"),
 ]
 
 
@@ -67,8 +71,36 @@ def test_the_sparse_belief_takes_the_flights_an_exact_one_cannot():
     # issue 13's dense flight: 200 steps of 64 readings, past the exact GP's factor limit
     dense = {"steps": 200, "samples_per_action": 64}
     with pytest.raises(ConfigError, match='use belief = "sparse"'):
-        MissionConfig(**dense)
-    assert MissionConfig(**dense, belief="sparse").steps == 200
+        MissionConfig(**dense).check_readings("kinematic")
+    MissionConfig(**dense, belief="sparse").check_readings("kinematic")
+    # ... and its twin flight, 10 minutes at 20 Hz: 600 steps of 1 s, 20 readings each
+    ten_minutes = {"steps": 600, "range_rate_hz": 20.0}
+    with pytest.raises(ConfigError, match="600 x 20 readings"):
+        MissionConfig(**ten_minutes).check_readings("twin")
+    MissionConfig(**ten_minutes, belief="sparse").check_readings("twin")
+    MissionConfig(**ten_minutes).check_readings("kinematic")  # 8 an action: 4,800
+
+
+def test_the_twin_readings_follow_the_rate_and_the_action_s_duration():
+    # readings an action = its seconds (action_length / speed) x the rate, rounded up
+    assert MissionConfig().readings_per_action("twin") == 20
+    assert MissionConfig(range_rate_hz=26.1, action_length=0.75,
+                         speed=0.5).readings_per_action("twin") == 40  # 1.5 s x 26.1
+    assert MissionConfig(samples_per_action=64).readings_per_action("kinematic") == 64
+    # A flight that is within the limit on the kinematic link is refused on the twin's:
+    # 1,000 steps x 20 readings > 8,192, 1,000 x 8 is not.
+    config = MissionConfig(steps=1000)
+    config.check_readings("kinematic")
+    with pytest.raises(ConfigError, match="1000 x 20 readings"):
+        config.check_readings("twin")
+    with pytest.raises(ConfigError, match="more than the limit of 1,000"):
+        MissionConfig(range_rate_hz=500.0, action_length=3.0).check_readings("twin")
+    with pytest.raises(ConfigError, match="range_rate_hz 501 is more than the limit"):
+        MissionConfig(range_rate_hz=501.0)
+    with pytest.raises(ConfigError, match="less than one reading an action"):
+        MissionConfig(range_rate_hz=0.5)
+    with pytest.raises(ConfigError, match="range_rate_hz"):
+        MissionConfig(range_rate_hz=0.0)
 
 
 def test_the_limits_are_in_the_help(capsys):

@@ -36,9 +36,11 @@ def test_fly_the_sitl_twin_over_udp(tmp_path, capsys, autopilot):
     assert phases[1].endswith(f"armed in {mode}")
     terrain = make_terrain("hills", terrain_stream(0))
     rows = list(csv.DictReader((out / "observations.csv").open()))
-    assert len(rows) == 3 * 8  # one reading per sample point
+    # Every DISTANCE_SENSOR message of each action's flight (the sitl's 25 Hz of vehicle
+    # time, 1 s or more an action): tests/test_sitl_reading_rate.py counts them exactly.
+    assert all(sum(r["step"] == str(k) for r in rows) >= 25 for k in (1, 2, 3))
     ok = [r for r in rows if r["valid"] == "1"]
-    assert len(ok) >= 20  # 1 % dropouts in the sensor model
+    assert len(ok) >= len(rows) - 6  # 1 % dropouts in the sensor model
     xy = np.array([[float(r["x"]), float(r["y"])] for r in ok])
     err = np.array([float(r["z"]) for r in ok]) - terrain.height(xy)
     # Tolerances: 2 cm sensor noise, 0.5 cm cm-rounding, ~2 cm estimator error, and the 3

@@ -79,7 +79,9 @@ def test_tracks_turns_between_the_five(hills):
         samples = link.fly(action)
         assert samples.info.truth.tracking_rms_m < 0.10, (degrees, samples.info)
         assert np.linalg.norm(link.true_state().position[:2] - action.end.xy) < 0.15
-        assert samples.valid.sum() == len(action.points)  # every reading taken
+        # A reading every 1/20 s of the flight, all but the 1 % dropouts valid.
+        assert abs(len(samples.z) - 20 * samples.info.duration_s) <= 1
+        assert samples.valid.sum() >= len(samples.z) - 3
 
 
 def test_wind_really_perturbs_the_vehicle(hills):
@@ -117,26 +119,50 @@ def test_same_seed_same_samples_bit_for_bit(hills):
     assert not np.array_equal(a[0].range_m, c[0].range_m, equal_nan=True)
 
 
-def test_samples_are_at_the_action_points_and_from_the_estimate(hills):
+@pytest.mark.parametrize("rate", [8.0, 20.0, 50.0])
+def test_readings_come_at_the_sensor_rate_through_the_flight(hills, rate):
+    link = make_twin_link(hills, ALT, np.random.default_rng(8), range_rate_hz=rate)
+    link.start(Pose(1.0, 1.0, 0.5), ALT)
+    aset = ActionSet(length=1.0)
+    flown = [link.fly(aset.all_actions(link.pose())[k]) for k in (2, 0, 4, 1)]
+    for s in flown:
+        # One reading every 1 / rate s of the action's flight: its duration x rate, within
+        # one (where the clock falls at its start and end).
+        assert abs(len(s.z) - s.info.duration_s * rate) <= 1
+    # The clock runs on across actions: readings 1 / rate apart from the first to the last,
+    # none lost or doubled at an action's end, each at the physics step (2 ms) nearest its
+    # time, and the first one period after the start hover.
+    t = np.concatenate([s.t for s in flown])
+    np.testing.assert_allclose(np.diff(t), 1.0 / rate, atol=link.sim.dt + 1e-9)
+    np.testing.assert_allclose(t - t[0], np.arange(len(t)) / rate, atol=link.sim.dt + 1e-9)
+    assert abs(t[0] - (link.config.settle_time + 1.0 / rate)) <= link.sim.dt / 2 + 1e-9
+    total = sum(s.info.duration_s for s in flown)
+    assert abs(len(t) - total * rate) <= 1
+
+
+def test_readings_are_where_the_vehicle_is_and_from_the_estimate(hills):
     link = make_twin_link(hills, ALT, np.random.default_rng(8), ptam_drift=0.0)
     link.start(Pose(1.0, 1.0, 0.5), ALT)
     aset = ActionSet(length=1.0)
     for _ in range(3):
         action = aset.all_actions(link.pose())[1]
         s = link.fly(action)
-        assert len(s.z) == len(action.points) == 8
-        assert np.all(np.diff(s.t) > 0)
-        # The sensor fires where the vehicle is at each sample point (within the tracking
-        # error and one 20 ms control tick at 1 m/s: 2 cm + a few cm).
-        np.testing.assert_allclose(s.info.truth.position[:, :2], action.points, atol=0.08)
+        n = len(s.z)
+        assert n >= 19  # 20 Hz over a second or more of flight
+        # Each reading is taken where the vehicle is then: on the action (within the
+        # tracking error, a few cm, and the distance flown in one control tick, 2 cm).
+        dense = action.position(np.linspace(0.0, 1.0, 2001))
+        gap = np.min(np.linalg.norm(s.info.truth.position[:, None, :2] - dense[None], axis=2),
+                     axis=1)
+        assert np.max(gap) < 0.08
         good_xy, good_z = s.good
-        assert len(good_z) >= 5  # 1 % dropouts: losing 4 of 8 is ~1e-6 likely
+        assert len(good_z) >= n - 4  # 1 % dropouts: losing 5 of 20 is ~1e-6 likely
         # Ground heights from the estimated pose: within a few cm of the truth (estimate error
         # ~1.5 cm, the 3 degree cone ~1-3 cm on slopes, 2 cm sensor noise): 15 cm is > 4 sigma.
         truth = hills.height(good_xy)
         assert np.max(np.abs(good_z - truth)) < 0.15
         # What the viewer draws: rays from the estimated sensor position, a 10 Hz pose trace.
-        assert s.info.ray_origins.shape == (8, 3)
+        assert s.info.ray_origins.shape == (n, 3)
         assert s.info.trace.est_quat.shape[1] == 4
         assert len(s.info.trace.t) >= 10 * s.info.duration_s
         # The ground points are the estimate's, not the truth's.

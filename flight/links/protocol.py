@@ -76,6 +76,8 @@ class FlightInfo:
         draws the rays from; None: straight down from the mapping altitude.
     trace: the pose through the action, or None. truth: the twin's ground truth, or None.
     readings: accepted rangefinder readings received over the action (MAVLink), or None.
+    window_s: the vehicle-clock interval (start, end), s, whose DISTANCE_SENSOR readings the
+        action took (MAVLink: its stream's start to its reference's end), or None.
     """
 
     clock_s: float | None = None
@@ -87,6 +89,7 @@ class FlightInfo:
     trace: PoseTrace | None = None
     truth: TwinTruth | None = None
     readings: int | None = None
+    window_s: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)

@@ -3,14 +3,16 @@
 Flying one action: the action becomes a `vehicle.reference.SplineReference` at the speed its
 sharpest bend allows, the quadrotor tracks it one control tick at a time, and its
 rangefinder fires every 1 / rate_hz seconds of flight (at the physics step nearest that
-time), on a clock that runs on from one action to the next: an action of d seconds yields
-d x rate_hz readings, within one, and a flight of D seconds floor(D x rate_hz). Ground points are computed from the estimated pose and attitude,
+time), on a clock that runs on from one action to the next (through the control ticks
+flown, not the hovers between): an action flown for d seconds yields d x rate_hz readings,
+within one, and actions flown for D seconds in all D x rate_hz, within one. Ground points are computed from the estimated pose and attitude,
 never the true ones; the truth goes only into `FlightInfo.truth` and `true_state()`, for
 diagnostics, metrics and tests.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -113,18 +115,17 @@ class TwinLink:
         c = self.config
         speed = self.action_speed(action)
         ref_gen = SplineReference(action, self.altitude, speed, self._ref_speed, c.ramp_accel)
-        duration = ref_gen.duration
-        t_samples = self._reading_times(duration)
-        # The sensor fires at the physics step nearest each reading's time (2 ms: 2 mm at
-        # 1 m/s), inside the control tick that contains it; the flight lasts to the tick
-        # that holds the action's end.
-        phys = np.round(t_samples / self.sim.dt).astype(int)
-        ticks, offsets = phys // self.nstep, phys % self.nstep
-        n_ticks = int(round(duration / self.sim.dt)) // self.nstep + 1
+        # The flight lasts to the control tick that holds the action's end; the sensor
+        # fires at the physics step nearest each reading's time (2 ms: 2 mm at 1 m/s),
+        # inside the control tick that contains it.
+        n_ticks = int(round(ref_gen.duration / self.sim.dt)) // self.nstep + 1
         if n_ticks * self.dt > MAX_ACTION_S:  # a sharp bend slows it past the config's check
             raise LinkError(f"an action of {action.length:g} m would last "
                             f"{n_ticks * self.dt:,.0f} s at {speed:.3g} m/s, more than the "
                             f"limit of {MAX_ACTION_S:g} s (flight.limits)")
+        t_samples = self._reading_times(n_ticks * self.dt)
+        phys = np.round(t_samples / self.sim.dt).astype(int)
+        ticks, offsets = phys // self.nstep, phys % self.nstep
         ref = ref_gen.sample(np.arange(n_ticks) * self.dt)
         with q.timed():
             flown = q.fly_reference(ref, ticks, offsets)
@@ -132,15 +133,15 @@ class TwinLink:
         self._hold_target = None
         return self._samples(flown, speed)
 
-    def _reading_times(self, duration: float) -> np.ndarray:
-        """The times (s since this action's start) of the readings in [0, duration], on the
-        sensor's clock: the first where the last action's clock left it; the clock is moved
-        on to the next action."""
+    def _reading_times(self, span: float) -> np.ndarray:
+        """The times (s since this action's start) of the readings in the `span` s it is
+        flown, on the sensor's clock: the first where the last action left it; the clock
+        is moved on to the next action's start."""
         period, first = self.reading_period, self._next_reading
-        # 1e-9 s: a reading due at the action's very end (to rounding) is taken in it.
-        n = int(np.floor((duration - first) / period + 1e-9)) + 1 if first <= duration else 0
+        # A reading is this action's if its physics step is: its time rounds inside span.
+        n = max(0, math.ceil((span - 0.5 * self.sim.dt - first) / period))
         times = first + period * np.arange(n)
-        self._next_reading = (times[-1] + period - duration) if n else first - duration
+        self._next_reading = (times[-1] + period - span) if n else first - span
         return times
 
     def _samples(self, flown, speed: float) -> RangeSamples:

@@ -12,10 +12,12 @@ the twin flies them. Positions are the mission's world frame; the vehicle report
 its local origin (MavlinkConfig.origin). One progress line per phase: connecting, armed,
 taking off, mapping, landing.
 
-Samples: one reading per sample point (8 per action by default): the accepted DISTANCE_SENSOR
-reading nearest in vehicle time to the moment the reference passes the point, with the
-estimated pose interpolated at that reading's time; ground = p_est + R_est (offset + r axis)
-(flight.links.protocol.ground_points, as the twin computes it).
+Readings: every downward DISTANCE_SENSOR message stamped (vehicle time) within the action's
+flight, from its stream's start to the reference's end, at whatever rate the vehicle's
+sensor sends them; each is a row, valid when the telemetry checks pass (the others stay, as
+invalid rows). Each is placed with the estimated pose interpolated at its time; ground =
+p_est + R_est (offset + r axis) (flight.links.protocol.ground_points, as the twin computes
+it).
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ from flight.links.protocol import FlightInfo, LinkError, RangeSamples, ground_po
 from planner.actions import Action, Pose
 from vehicle.frames import LocalFrame
 from vehicle.mavlink import arducopter_custom_mode, px4_mode_params
-from vehicle.reference import cornering_speed, sample_times
+from vehicle.reference import cornering_speed
 from vehicle.rotations import quat_to_matrix
 
 COMMAND_ATTEMPTS = 3
@@ -67,8 +69,8 @@ class MavlinkConfig:
     sensor_offset: rangefinder position in the body frame FLU, m (3,); sensor_axis: its unit
         axis, body FLU (default straight down; the twin's sensor is 7 mm below the centre,
         inside the tests' tolerance).
-    max_reading_gap: a sample point with no accepted reading within this much vehicle time is
-        invalid, s.
+    max_reading_gap: how long past an action's end (vehicle s) its last readings may take to
+        arrive: the link waits this long before it reads them.
     origin: the vehicle's local origin (where its estimator started: PX4's take-off point)
         in the mission's world frame, m (3,).
     failsafe: geofence, minimum height, link loss, telemetry checks.
@@ -364,9 +366,9 @@ class MavlinkLink:
         return Pose(float(p[0]), float(p[1]), self.telemetry.yaw())
 
     def fly(self, action: Action) -> RangeSamples:
-        """Stream the action's reference from the worker and return one reading per sample
-        point (module docstring). GeofenceBreach (nothing sent) if any of it leaves the
-        fence."""
+        """Stream the action's reference from the worker and return every reading the
+        vehicle sent over its flight (module docstring). GeofenceBreach (nothing sent) if
+        any of it leaves the fence."""
         c = self.config
         dense = action.position(np.linspace(0.0, 1.0, 101))
         pts = np.column_stack([dense, np.full(len(dense), self.altitude)])
@@ -383,46 +385,34 @@ class MavlinkLink:
         stream = Spline(action, self.altitude, speed, v0, c.ramp_accel)
         t0 = self.send_stream(stream, start_at)
         self._spline = (stream, t0)
-        t_samples = t0 + sample_times(stream.reference)
         t_end = t0 + stream.duration
         self._wait_vehicle_time(t_end + c.max_reading_gap)
         self._mark_span()
-        return self._samples(t_samples, t0, t_end, speed)
+        return self._samples(t0, t_end, speed)
 
-    def _samples(self, t_samples: np.ndarray, t0: float, t_end: float,
-                 speed: float) -> RangeSamples:
+    def _samples(self, t0: float, t_end: float, speed: float) -> RangeSamples:
+        """A row for each reading stamped in [t0, t_end] (vehicle s)."""
         c = self.config
         tel = self.telemetry
-        n = len(t_samples)
-        # Accepted readings in the window (the filter sees each reading once, in order).
-        readings = tel.accepted_ranges(t_samples[0] - 1.0, t_samples[-1] + 1.0)
-        xy = np.full((n, 2), np.nan)
-        z = np.full(n, np.nan)
-        rng = np.full(n, np.nan)
-        valid = np.zeros(n, dtype=bool)
-        t_out = t_samples - (self._t_mission or 0.0)
-        p_at = np.zeros((n, 3))
+        readings = tel.ranges_in(t0, t_end)
+        n = len(readings)
+        r_t = np.array([r[0] for r in readings], dtype=float)
+        rng = np.array([r[1] for r in readings], dtype=float)
+        valid = np.array([r[2] for r in readings], dtype=bool)
         track = tel.position_track()
-        r_t = np.array([r[0] for r in readings])
-        offset, axis = np.array(c.sensor_offset), np.array(c.sensor_axis)
-        for i, ts in enumerate(t_samples):
-            p_at[i] = position_at(track, ts)
-            xy[i] = p_at[i][:2]
-            if not len(r_t):
-                continue
-            j = int(np.argmin(np.abs(r_t - ts)))
-            q = tel.attitude_at(r_t[j])
-            if abs(r_t[j] - ts) > c.max_reading_gap or q is None:
-                continue
-            tr, r = readings[j]
-            p_at[i] = position_at(track, tr)
-            ground = ground_points(p_at[i][None, :], quat_to_matrix(q)[None, :, :], offset,
-                                   axis, np.array([r]))[0]
-            xy[i], z[i], rng[i], valid[i] = ground[:2], ground[2], r, True
-            t_out[i] = tr - (self._t_mission or 0.0)
+        p_at = np.array([position_at(track, t) for t in r_t]).reshape(n, 3)
+        quats = [tel.attitude_at(t) for t in r_t]
+        valid &= np.array([q is not None for q in quats], dtype=bool)
+        rot = np.array([quat_to_matrix(q) if q is not None else np.eye(3) for q in quats])
+        ground = ground_points(p_at, rot.reshape(n, 3, 3), np.array(c.sensor_offset),
+                               np.array(c.sensor_axis), np.where(valid, rng, np.nan))
+        xy = np.where(valid[:, None], ground[:, :2], p_at[:, :2])
         info = FlightInfo(clock_s=float(tel.positions[-1][0]), duration_s=float(t_end - t0),
-                          speed_m_s=speed, estimated_position=p_at, readings=len(readings))
-        return RangeSamples(xy=xy, z=z, valid=valid, t=t_out, range_m=rng, info=info)
+                          speed_m_s=speed, estimated_position=p_at, readings=int(valid.sum()),
+                          window_s=(float(t0), float(t_end)))
+        return RangeSamples(xy=xy, z=np.where(valid, ground[:, 2], np.nan), valid=valid,
+                            t=r_t - (self._t_mission or 0.0),
+                            range_m=np.where(valid, rng, np.nan), info=info)
 
     def hold(self) -> None:
         """Hover at the current estimate (mapping altitude) for hold_time vehicle seconds.

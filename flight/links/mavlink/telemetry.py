@@ -136,14 +136,13 @@ class VehicleTelemetry:
         return (np.array([p[0] for p in self.positions]),
                 np.array([p[1] for p in self.positions]).reshape(-1, 3))
 
-    def accepted_ranges(self, t0: float, t1: float) -> list[tuple[float, float]]:
-        """[(vehicle s, range m)] of the readings stamped in [t0, t1] that pass the checks
-        (each reading is checked once, in order, and dropped with everything before t1)."""
+    def ranges_in(self, t0: float, t1: float) -> list[tuple[float, float, bool]]:
+        """[(vehicle s, range m, passed)] of every downward reading stamped in [t0, t1], in
+        order, each checked once by the filter (passed: it is usable); those stamped up to
+        t1 are dropped from the buffer (a reading belongs to one action at most)."""
         track = self.position_track()
-        out = []
-        for t, cur, lo, hi, q in self.ranges:
-            if t0 <= t <= t1 and self.filter.range(cur, lo, hi, q, position_at(track, t)):
-                out.append((t, cur / 100.0))
+        out = [(t, cur / 100.0, self.filter.range(cur, lo, hi, q, position_at(track, t)))
+               for t, cur, lo, hi, q in self.ranges if t0 <= t <= t1]
         self.ranges = [r for r in self.ranges if r[0] > t1]
         return out
 
