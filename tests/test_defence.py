@@ -123,8 +123,10 @@ def test_no_rejected_reading_reaches_the_belief(tmp_path):
     link = make_twin_link(terrain, config.altitude, sensor_rng,
                           faults=[parse_fault("range-spikes:3,6,1"),
                                   parse_fault("range-stuck:8,2,1")])
+    readings = []
     result = run_mission(config, link, build_planner(config, planner_rng), terrain, start_rng,
-                         out_dir=tmp_path, defence=DefenceConfig())
+                         out_dir=tmp_path, defence=DefenceConfig(),
+                         on_step=lambda rec: readings.append(len(rec.samples.z)))
     with (tmp_path / "observations.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     acc = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in rows
@@ -133,4 +135,5 @@ def test_no_rejected_reading_reaches_the_belief(tmp_path):
     np.testing.assert_array_equal(result.samples_xy, acc[:, :2])
     np.testing.assert_array_equal(result.samples_z, acc[:, 2])
     assert sum(result.rejected[k] for k in ("gate", "stuck")) > 0
-    assert len(rows) == 5 * config.reward_points
+    # Every reading the link returned is a row: 20 Hz over 5 actions of a second or more.
+    assert len(rows) == sum(readings) and len(readings) == 5 and min(readings) >= 19

@@ -26,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # steps.csv's and summary.json's wall-clock columns and keys: they time this machine, not
 # the flight, so no two runs share them.
 WALL_COLUMNS = ("planning_time_s", "fit_time_s")
-WALL_KEYS = (*WALL_COLUMNS, "wall_time_s", "real_time_factor")
+WALL_KEYS = (*WALL_COLUMNS, "wall_time_s", "real_time_factor", "planning_median_first_20_s",
+             "planning_median_last_20_s")
 # BO-POMDP with a 2-step look-ahead (its tree draws from the planner's Generator): ~0.3 s a
 # step on a loaded machine, so a SIGKILL lands mid-flight.
 KINEMATIC = ["fly", "--link", "kinematic", "--rerun", "off", "--quiet", "--seed", "3",
@@ -289,7 +290,10 @@ def test_a_mavlink_flight_resumes_from_its_own_run_json(tmp_path, capsys, monkey
                      "--link-timeout", "5", "--link", link]) == 0
     capsys.readouterr()
     final = (out / "observations.csv").read_text().splitlines()
-    assert final[:len(first)] == first and len(final) == 1 + 3 * 8  # append-only, 8 a step
+    assert final[:len(first)] == first  # append-only
+    # Every DISTANCE_SENSOR message of each step's flight (25 Hz, a second or more a step).
+    steps_logged = [line.split(",")[0] for line in final[1:]]
+    assert [steps_logged.count(str(k)) >= 20 for k in (1, 2, 3)] == [True] * 3
     with (out / "steps.csv").open() as fh:
         assert [int(r["step"]) for r in csv.DictReader(fh)] == [0, 1, 2, 3]
     summary = json.loads((out / "summary.json").read_text())

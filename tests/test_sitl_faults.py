@@ -138,7 +138,8 @@ def test_distance_sensor_fault_is_rejected_and_counted(tmp_path, fault, reason):
     assert counts.get(reason, 0) > 40
     rows = list(csv.DictReader((tmp_path / "run" / "observations.csv").open()))
     last = [r for r in rows if r["step"] == "5"]
-    assert len(last) == 8 and all(r["valid"] == "0" for r in last)
+    # Every DISTANCE_SENSOR message of the action (25 Hz, a second or more), all refused.
+    assert len(last) >= 20 and all(r["valid"] == "0" for r in last)
     first = [r for r in rows if r["step"] == "1"]
     assert sum(r["valid"] == "1" for r in first) >= 4  # before the fault: readings good
 
