@@ -5,9 +5,9 @@ sharpest bend allows, the quadrotor tracks it one control tick at a time, and it
 rangefinder fires every 1 / rate_hz seconds of flight (at the physics step nearest that
 time), on a clock that runs on from one action to the next (through the control ticks
 flown, not the hovers between): an action flown for d seconds yields d x rate_hz readings,
-within one, and actions flown for D seconds in all D x rate_hz, within one. Ground points are computed from the estimated pose and attitude,
-never the true ones; the truth goes only into `FlightInfo.truth` and `true_state()`, for
-diagnostics, metrics and tests.
+within one, and actions flown for D seconds in all D x rate_hz, within one. Ground points
+are computed from the estimated pose and attitude, never the true ones; the truth goes only
+into `FlightInfo.truth` and `true_state()`, for diagnostics, metrics and tests.
 """
 
 from __future__ import annotations
