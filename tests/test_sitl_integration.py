@@ -45,8 +45,11 @@ def test_fly_the_sitl_twin_over_udp(tmp_path, capsys, autopilot):
     err = np.array([float(r["z"]) for r in ok]) - terrain.height(xy)
     # Tolerances: 2 cm sensor noise, 0.5 cm cm-rounding, ~2 cm estimator error, and the 3
     # degree cone reporting its nearest hit (up to ~8 cm shorter on the hills' slopes at 3 m,
-    # so ground reads high: measured mean +4.5 cm, max 11 cm).
-    assert np.max(np.abs(err)) < 0.2
+    # so ground reads high: measured mean +4.5 cm, max 11 cm); and now that every message
+    # is a reading, those of the first action's ramp from hover, where the vehicle pitches at
+    # up to ~1 rad/s and a reading takes the attitude nearest its stamp (up to 20 ms off at
+    # 25 Hz): 3 m x 1 rad/s x 0.02 s = 6 cm more (measured max 19 cm over 92 readings).
+    assert np.max(np.abs(err)) < 0.25
     assert abs(np.mean(err)) < 0.08
     s = json.loads(stats.read_text())
     assert s["setpoints"] > 30  # the gaps between them are wall time: benchmarks/bench_mavlink.py
