@@ -2,14 +2,17 @@
 
 Flying one action: the action becomes a `vehicle.reference.SplineReference` at the speed its
 sharpest bend allows, the quadrotor tracks it one control tick at a time, and its
-rangefinder fires when the reference passes each sample point's arc length (at the physics
-step nearest that time). Ground points are computed from the estimated pose and attitude,
-never the true ones; the truth goes only into `FlightInfo.truth` and `true_state()`, for
-diagnostics, metrics and tests.
+rangefinder fires every 1 / rate_hz seconds of flight (at the physics step nearest that
+time), on a clock that runs on from one action to the next (through the control ticks
+flown, not the hovers between): an action flown for d seconds yields d x rate_hz readings,
+within one, and actions flown for D seconds in all D x rate_hz, within one. Ground points
+are computed from the estimated pose and attitude, never the true ones; the truth goes only
+into `FlightInfo.truth` and `true_state()`, for diagnostics, metrics and tests.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -22,7 +25,7 @@ from twin.faults import FaultInjector, FaultSpec
 from twin.models.terrain_gen import Terrain
 from twin.quadrotor import EstimatedState, Quadrotor, TwinConfig, twin_config
 from twin.sim import TrueState
-from vehicle.reference import SplineReference, cornering_speed, hold_reference, sample_times
+from vehicle.reference import SplineReference, cornering_speed, hold_reference
 from vehicle.rotations import quat_yaw
 
 
@@ -54,6 +57,7 @@ class TwinLink:
         self._ref_speed = 0.0
         self._hold_target: np.ndarray | None = None
         self._hold_yaw = 0.0
+        self._next_reading = self.reading_period  # flight s from the next action's start
         self.started = False
         self.landed = False
 
@@ -83,6 +87,7 @@ class TwinLink:
         self.quadrotor.place(target, pose.heading)
         self.started, self.landed = True, False
         self._ref_speed = 0.0
+        self._next_reading = self.reading_period
         self._hold_target, self._hold_yaw = target, pose.heading
         self._hover(self.config.settle_time)
 
@@ -92,9 +97,14 @@ class TwinLink:
         p = self.quadrotor.estimator.position
         return Pose(float(p[0]), float(p[1]), quat_yaw(self.quadrotor.attitude_estimate))
 
+    @property
+    def reading_period(self) -> float:
+        """Flight seconds between two rangefinder readings (1 / the sensor's rate_hz)."""
+        return 1.0 / self.config.rangefinder.rate_hz
+
     def fly(self, action: Action) -> RangeSamples:
-        """Fly `action` at the mapping altitude and return the rangefinder samples fired at
-        its sample points' arc lengths.
+        """Fly `action` at the mapping altitude and return the rangefinder readings taken
+        every reading_period seconds of its flight (the module docstring).
 
         Invalid readings keep NaN in z and range_m, and the estimated nadir in xy. info: the
         sim clock, duration and speed, the estimated position, position std and sensor
@@ -105,22 +115,34 @@ class TwinLink:
         c = self.config
         speed = self.action_speed(action)
         ref_gen = SplineReference(action, self.altitude, speed, self._ref_speed, c.ramp_accel)
-        t_samples = sample_times(ref_gen)
-        # The sensor fires at the physics step nearest each sample time (2 ms: 2 mm at
-        # 1 m/s), inside the control tick that contains it.
-        phys = np.round(t_samples / self.sim.dt).astype(int)
-        ticks, offsets = phys // self.nstep, phys % self.nstep
-        n_ticks = int(ticks.max()) + 1
+        # The flight lasts to the control tick that holds the action's end; the sensor
+        # fires at the physics step nearest each reading's time (2 ms: 2 mm at 1 m/s),
+        # inside the control tick that contains it.
+        n_ticks = int(round(ref_gen.duration / self.sim.dt)) // self.nstep + 1
         if n_ticks * self.dt > MAX_ACTION_S:  # a sharp bend slows it past the config's check
             raise LinkError(f"an action of {action.length:g} m would last "
                             f"{n_ticks * self.dt:,.0f} s at {speed:.3g} m/s, more than the "
                             f"limit of {MAX_ACTION_S:g} s (flight.limits)")
+        t_samples = self._reading_times(n_ticks * self.dt)
+        phys = np.round(t_samples / self.sim.dt).astype(int)
+        ticks, offsets = phys // self.nstep, phys % self.nstep
         ref = ref_gen.sample(np.arange(n_ticks) * self.dt)
         with q.timed():
             flown = q.fly_reference(ref, ticks, offsets)
         self._ref_speed = speed
         self._hold_target = None
         return self._samples(flown, speed)
+
+    def _reading_times(self, span: float) -> np.ndarray:
+        """The times (s since this action's start) of the readings in the `span` s it is
+        flown, on the sensor's clock: the first where the last action left it; the clock
+        is moved on to the next action's start."""
+        period, first = self.reading_period, self._next_reading
+        # A reading is this action's if its physics step is: its time rounds inside span.
+        n = max(0, math.ceil((span - 0.5 * self.sim.dt - first) / period))
+        times = first + period * np.arange(n)
+        self._next_reading = (times[-1] + period - span) if n else first - span
+        return times
 
     def _samples(self, flown, speed: float) -> RangeSamples:
         """RangeSamples of a twin.quadrotor.ReferenceFlight: ground points from the estimate."""
@@ -246,7 +268,8 @@ def make_twin_link(terrain: Terrain, altitude: float, rng: np.random.Generator,
 def mission_twin_link(terrain: Terrain, config, rng: np.random.Generator,
                       faults: Sequence[FaultSpec] = ()) -> TwinLink:
     """The twin for a mission `config` (flight.mission.config.MissionConfig): the sensor
-    noise and the speed come from the mission (the belief's noise_var defaults to
+    noise, its rate and the speed come from the mission (the belief's noise_var defaults to
     noise_std^2, so the GP knows the sensor it is fed by)."""
     return make_twin_link(terrain, config.altitude, rng, faults=faults,
-                          range_sigma=config.noise_std, speed=config.speed)
+                          range_sigma=config.noise_std, range_rate_hz=config.range_rate_hz,
+                          speed=config.speed)
