@@ -270,32 +270,102 @@ def test_resume_errors(tmp_path):
         load_resume(tmp_path)
 
 
+def _telemetry_by_row(path: Path) -> list[dict[str, int]]:
+    """steps.csv's telemetry_rejected column, row by row ({} where empty)."""
+    with path.open(newline="") as fh:
+        return [json.loads(r["telemetry_rejected"] or "{}") for r in csv.DictReader(fh)]
+
+
+def _summed(counts: list[dict[str, int]]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for c in counts:
+        for k, v in c.items():
+            total[k] = total.get(k, 0) + v
+    return total
+
+
 def test_a_mavlink_flight_resumes_from_its_own_run_json(tmp_path, capsys, monkeypatch):
     """A real vehicle is not replayed: the resumed flight takes off again, flies to the last
-    logged pose and goes on; the belief and the counts are the log's. The vehicle is the
-    twin's MAVLink SITL (5x real time) the MAVLink tests fly."""
+    logged pose and goes on; the belief and the counts are the log's, the telemetry the
+    link refused included (steps.csv logs it a step at a time). The vehicle is the twin's
+    MAVLink SITL (5x real time) the MAVLink tests fly; its rangefinder reports invalid
+    readings from 5 vehicle s after each arming (take-off ~3 s, a 1 s hold, ~1.2 s an
+    action): the second step of each session sees them."""
     (tmp_path / "m.toml").write_text("iterations = 30\nstart = [0.0, 0.0, 0.0]\n")
     out = tmp_path / "run"
-    with sitl_process("--speed", "5", "--start", "0,0") as port:
+    with sitl_process("--speed", "5", "--start", "0,0", "--range-fault", "invalid@5") as port:
         link = f"mavlink://127.0.0.1:{port}"
-        stop_flights_after(monkeypatch, 1)
-        assert main(["fly", "--link", link, "--steps", "3", "--config", str(tmp_path / "m.toml"),
+        stop_flights_after(monkeypatch, 2)
+        assert main(["fly", "--link", link, "--steps", "4", "--config", str(tmp_path / "m.toml"),
                      "--rerun", "off", "--quiet", "--out", str(out), "--link-timeout", "5",
                      "--time-limit", "3600"]) == 0
         monkeypatch.undo()
         assert json.loads((out / "run.json").read_text())["link"] == link
         first = (out / "observations.csv").read_text().splitlines()
+        first_refused = _summed(_telemetry_by_row(out / "steps.csv"))
+        assert first_refused.get("range_invalid", 0) > 0  # the first session's, logged
         assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet",
                      "--link-timeout", "5", "--link", link]) == 0
     capsys.readouterr()
     final = (out / "observations.csv").read_text().splitlines()
-    assert final[:len(first)] == first and len(final) == 1 + 3 * 8  # append-only, 8 a step
+    assert final[:len(first)] == first and len(final) == 1 + 4 * 8  # append-only, 8 a step
     with (out / "steps.csv").open() as fh:
-        assert [int(r["step"]) for r in csv.DictReader(fh)] == [0, 1, 2, 3]
+        assert [int(r["step"]) for r in csv.DictReader(fh)] == [0, 1, 2, 3, 4]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "completed" and summary["steps_flown"] == 3
+    assert summary["status"] == "completed" and summary["steps_flown"] == 4
     with (out / "observations.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert summary["observations"] == sum(r["accepted"] == "1" for r in rows)
     assert summary["rejected"] == {r: sum(row["reason"] == r for row in rows)
                                    for r in summary["rejected"]}
+    # The telemetry refused over the whole flight: both sessions' rows, the first's kept.
+    telemetry = summary["telemetry_rejected"]
+    assert telemetry == _summed(_telemetry_by_row(out / "steps.csv"))
+    assert telemetry["range_invalid"] > first_refused["range_invalid"]  # the second's too
+
+
+def test_an_older_steps_log_without_telemetry_resumes_in_its_own_columns(
+        tmp_path, capsys, kinematic_reference):
+    """A steps.csv written before telemetry refusals were logged (STEP_COLUMNS_V1) is read
+    (counting none) and continued in its own columns; the flight is the same one."""
+    from flight.mission.logs import STEP_COLUMNS, STEP_COLUMNS_V1
+
+    out = tmp_path / "run"
+    _kill_after(KINEMATIC, out, 4)
+    with (out / "steps.csv").open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert tuple(rows[0]) == STEP_COLUMNS
+    with (out / "steps.csv").open("w", newline="") as fh:  # as the older version wrote it
+        csv.writer(fh).writerows(r[:len(STEP_COLUMNS_V1)] for r in rows)
+    assert load_resume(out).telemetry_rejected == {}
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
+    capsys.readouterr()
+    with (out / "steps.csv").open(newline="") as fh:
+        resumed = list(csv.reader(fh))
+    assert tuple(resumed[0]) == STEP_COLUMNS_V1
+    assert {len(r) for r in resumed} == {len(STEP_COLUMNS_V1)}
+    reference = _steps_without_wall_times(kinematic_reference / "steps.csv")
+    assert _steps_without_wall_times(out / "steps.csv") == [
+        {k: v for k, v in r.items() if k != "telemetry_rejected"} for r in reference]
+    assert _summary(out) == _summary(kinematic_reference)
+
+
+def test_the_telemetry_counts_are_summed_from_every_row(tmp_path):
+    """load_resume sums steps.csv's telemetry_rejected column over every row (start row
+    included): the counts a resumed flight's summary goes on from."""
+    from flight.mission.logs import StepLog
+    from planner.actions import Pose
+
+    log = StepLog(tmp_path / "steps.csv")
+    log.write(0, Pose(0.0, 0.0, 0.0), telemetry_rejected={"pose": 2})
+    log.write(1, Pose(1.0, 0.0, 0.0), 1.0, 1.0, 0.1, 0, Pose(1.0, 0.0, 0.0), None, None, 0.0,
+              {"pose": 1, "range_invalid": 5})
+    log.write(2, Pose(2.0, 0.0, 0.0), 1.0, 2.0, 0.1, 0, Pose(2.0, 0.0, 0.0), None, None, 0.0,
+              {})
+    log.close()
+    assert load_resume(tmp_path).telemetry_rejected == {"pose": 3, "range_invalid": 5}
+    text = (tmp_path / "steps.csv").read_text()
+    negative = text.replace('""range_invalid"": 5', '""range_invalid"": -5')
+    (tmp_path / "steps.csv").write_text(negative)
+    with pytest.raises(ResumeError, match="telemetry_rejected is not counts"):
+        load_resume(tmp_path)

@@ -213,8 +213,6 @@ def flight_summary(result: MissionResult, plan: FlightPlan, link: DroneLink,
                    grid: dict[str, np.ndarray], wall_time_s: float) -> dict[str, Any]:
     """summary.json (docs/formats.md defines every key)."""
     config = plan.config
-    # Only the MAVLink link checks telemetry (its VehicleTelemetry counts what it refused).
-    telemetry = getattr(link, "telemetry", None)
     return {
         **{k: result.metrics[k] for k in ("rmse", "wrmse", "mnll", "prior_rmse", "flat_rmse")},
         "real_time_factor": link.real_time_factor(),
@@ -233,7 +231,7 @@ def flight_summary(result: MissionResult, plan: FlightPlan, link: DroneLink,
         "status": result.status,
         "rejected": result.rejected,
         "stop_reason": result.reason,
-        "telemetry_rejected": dict(telemetry.rejected) if telemetry is not None else {},
+        "telemetry_rejected": result.telemetry_rejected,  # steps.csv's, over the flight
         "faults": [str(f) for f in plan.faults],
         "wall_time_s": wall_time_s,
         "config": config.to_dict(),

@@ -9,7 +9,11 @@ reads them back):
   reward, planning wall time, the planner Generator's state (JSON) so a resumed planner
   draws what it would have drawn, the learned belief's state (JSON: kernel log parameters,
   noise variance, prior mean, fit count; empty with fixed hyper-parameters) so a resumed
-  belief is the one the flight had, and the learner's wall time after the step.
+  belief is the one the flight had, the learner's wall time after the step, and the
+  telemetry the link refused during the step (JSON counts by reason: a MAVLink link's
+  checks; empty when none), so a resumed flight's summary counts them over the whole flight.
+  A steps.csv of an older version, without that last column (STEP_COLUMNS_V1), is read
+  and continued in its own columns.
 
 Both are appended a step at a time, fsynced (flight.output.durable): a crash loses nothing
 measured. A full disk (ENOSPC, EFBIG under a file-size limit, EDQUOT) is a failsafe,
@@ -36,7 +40,9 @@ OBSERVATION_COLUMNS = ("step", "t", "x", "y", "z", "range_m", "valid")
 SCREENED_COLUMNS = (*OBSERVATION_COLUMNS, "accepted", "reason")
 STEP_COLUMNS = ("step", "decision", "action_end_x", "action_end_y", "action_end_heading",
                 "end_x", "end_y", "end_heading", "reward", "accumulated", "planning_time_s",
-                "rng_state", "belief_state", "fit_time_s")
+                "rng_state", "belief_state", "fit_time_s", "telemetry_rejected")
+# steps.csv before it logged the telemetry refusals (still read and continued as it is).
+STEP_COLUMNS_V1 = STEP_COLUMNS[:-1]
 
 
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
@@ -103,23 +109,37 @@ class ObservationLog:
 
 
 class StepLog:
-    """steps.csv: one row per finished step (columns STEP_COLUMNS)."""
+    """steps.csv: one row per finished step (columns STEP_COLUMNS; an existing log of an
+    older version goes on in its own columns, STEP_COLUMNS_V1)."""
 
     def __init__(self, path: str | Path) -> None:
+        path = Path(path)
+        self.columns = STEP_COLUMNS
+        if path.exists() and path.stat().st_size > 0:
+            with path.open(newline="") as fh:
+                header = tuple(next(csv.reader(fh), ()))
+            if header not in (STEP_COLUMNS, STEP_COLUMNS_V1):
+                raise LogMismatch(f"{path}: its columns {','.join(header)[:60]!r} are not "
+                                  f"a steps log's {','.join(STEP_COLUMNS)!r}")
+            self.columns = header
         self._log = AppendLog(path, ",".join(STEP_COLUMNS) + "\r\n")
         self.path = self._log.path
 
     def write(self, step: int, end: Pose, reward: float = 0.0, accumulated: float = 0.0,
               planning_time_s: float = 0.0, decision: int = -1,
               action_end: Pose | None = None, rng_state: dict | None = None,
-              belief_state: dict | None = None, fit_time_s: float = 0.0) -> None:
+              belief_state: dict | None = None, fit_time_s: float = 0.0,
+              telemetry_rejected: dict[str, int] | None = None) -> None:
         a = action_end if action_end is not None else Pose(math.nan, math.nan, math.nan)
-        _append(self._log, _csv_line([[
-            int(step), int(decision), repr(float(a.x)), repr(float(a.y)),
-            repr(float(a.heading)), repr(float(end.x)), repr(float(end.y)),
-            repr(float(end.heading)), repr(float(reward)), repr(float(accumulated)),
-            repr(float(planning_time_s)), json.dumps(rng_state) if rng_state else "",
-            json.dumps(belief_state) if belief_state else "", repr(float(fit_time_s))]]))
+        row = [int(step), int(decision), repr(float(a.x)), repr(float(a.y)),
+               repr(float(a.heading)), repr(float(end.x)), repr(float(end.y)),
+               repr(float(end.heading)), repr(float(reward)), repr(float(accumulated)),
+               repr(float(planning_time_s)), json.dumps(rng_state) if rng_state else "",
+               json.dumps(belief_state) if belief_state else "", repr(float(fit_time_s))]
+        if self.columns == STEP_COLUMNS:
+            row.append(json.dumps(telemetry_rejected, sort_keys=True)
+                       if telemetry_rejected else "")
+        _append(self._log, _csv_line([row]))
 
     def close(self) -> None:
         self._log.close()

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -122,6 +123,9 @@ class MissionResult:
     reason: why the mission stopped early, one line ("" when it completed).
     replay_mismatch: a resumed flight on a replayable link: the first logged step that
         flying it again did not reproduce (flight.mission.replay), 0 when none.
+    telemetry_rejected: telemetry the link refused (a MAVLink link's checks), by reason,
+        from take-off to the last finished step, as steps.csv logs it (a resumed flight's
+        earlier sessions included); {} for a link that checks none.
     """
 
     start: Pose
@@ -138,6 +142,25 @@ class MissionResult:
     rejected: dict[str, int] = field(default_factory=dict)
     reason: str = ""
     replay_mismatch: int = 0
+    telemetry_rejected: dict[str, int] = field(default_factory=dict)
+
+
+class TelemetryTally:
+    """The link's telemetry refusals (its `telemetry.rejected`, cumulative for this link:
+    only a MAVLink link has one) cut into what each steps.csv row logs: the refusals since
+    the previous row; `total` sums the rows, from `logged` (a resumed flight's rows) on."""
+
+    def __init__(self, link: DroneLink, logged: dict[str, int] | None = None) -> None:
+        self.link = link
+        self.total: Counter = Counter(logged or {})
+        self._seen: Counter = Counter()
+
+    def since_last_row(self) -> dict[str, int]:
+        telemetry = getattr(self.link, "telemetry", None)
+        now = Counter(telemetry.rejected) if telemetry is not None else Counter()
+        delta, self._seen = now - self._seen, now
+        self.total.update(delta)
+        return dict(delta)
 
 
 def evaluate(belief: GaussianProcess, terrain: Terrain, config: MissionConfig) -> dict[str, float]:
@@ -206,11 +229,14 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
     steps_log = StepLog(Path(out_dir) / STEPS_FILE) if out_dir is not None else None
     status, last_range, reason = "completed", math.nan, ""
     rejected = {r: 0 for r in REASONS} if defence is not None else {}
+    tally = TelemetryTally(link, resume.telemetry_rejected if resume is not None else None)
     t_mission = time.monotonic()
     try:
         link.start(fly_from, config.altitude)
-        if steps_log is not None and (resume is None or resume.start is None):
-            steps_log.write(0, start)
+        if resume is None or resume.start is None:
+            refused = tally.since_last_row()  # take-off's: the start row's
+            if steps_log is not None:
+                steps_log.write(0, start, telemetry_rejected=refused)
         if resume is not None:
             t_replay = time.monotonic()
             done = replay(resume, start, link, belief, planner, learner, actions, defence)
@@ -254,12 +280,13 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
             fit_times.append(learning.time_s if learning is not None else 0.0)
             end = link.pose()
             path.append((end.x, end.y, end.heading))
+            refused = tally.since_last_row()
             if steps_log is not None:
                 index = next((i for i, c in enumerate(decision.candidates) if c is action), -1)
                 rng_state = getattr(getattr(planner, "rng", None), "bit_generator", None)
                 steps_log.write(step, end, reward, total, dt, index, action.end,
                                 rng_state.state if rng_state is not None else None,
-                                belief_state(belief, learner), fit_times[-1])
+                                belief_state(belief, learner), fit_times[-1], refused)
             if on_step is not None:
                 on_step(StepRecord(step, pose, action, reward, total, dt, samples, decision,
                                    belief, learning))
@@ -291,7 +318,9 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
                          fit_time_s=np.asarray(fit_times),
                          samples_xy=sx, samples_z=sz, metrics=evaluate(belief, terrain, config),
                          belief=belief, status=status, rejected=rejected, reason=reason,
-                         replay_mismatch=mismatch)
+                         replay_mismatch=mismatch,
+                         telemetry_rejected={k: v for k, v in sorted(tally.total.items())
+                                             if v})
 
 
 def belief_state(belief: GaussianProcess, learner: HyperLearner | None) -> dict | None:

@@ -15,14 +15,20 @@ import csv
 import io
 import json
 import math
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from flight.mission.defence import REASONS
-from flight.mission.logs import OBSERVATION_COLUMNS, SCREENED_COLUMNS, STEP_COLUMNS
+from flight.mission.logs import (
+    OBSERVATION_COLUMNS,
+    SCREENED_COLUMNS,
+    STEP_COLUMNS,
+    STEP_COLUMNS_V1,
+)
 from flight.output.durable import write_atomic
 from planner.actions import Pose
 
@@ -102,7 +108,8 @@ class ResumeState:
     finished steps, (step,). cut: the rows of step + 1, logged before a kill cut that step
     short, or None. rows: rows in observations.csv. rng_state: the planner Generator's state
     after the last finished step, or None. belief_state: the learned belief's state then
-    (flight.mission.loop.belief_state), or None.
+    (flight.mission.loop.belief_state), or None. telemetry_rejected: the telemetry the link
+    refused, by reason, summed over every row of steps.csv (the start row included).
     """
 
     step: int
@@ -112,6 +119,7 @@ class ResumeState:
     rows: int
     rng_state: dict | None
     belief_state: dict | None = None
+    telemetry_rejected: dict[str, int] = field(default_factory=dict)
 
     @property
     def pose(self) -> Pose | None:
@@ -202,13 +210,23 @@ def _json_object(text: str, what: str, where: str) -> dict | None:
     return value
 
 
+def _counts(text: str, what: str, where: str) -> dict[str, int]:
+    """A JSON object of counts (reason -> integer >= 0) column; {} when empty."""
+    value = _json_object(text, what, where) or {}
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
+               for v in value.values()):
+        raise ResumeError(f"{where}: {what} is not counts (integers >= 0)")
+    return value
+
+
 def read_steps(path: Path) -> list[dict[str, Any]]:
-    """The rows of steps.csv, checked: header, step numbers 0, 1, 2, ..., finite poses.
-    No rows (the file missing, empty or only its header: a flight killed before it logged
-    its start) is an empty list."""
+    """The rows of steps.csv, checked: header (STEP_COLUMNS, or an older version's
+    STEP_COLUMNS_V1, whose rows then count no telemetry), step numbers 0, 1, 2, ..., finite
+    poses. No rows (the file missing, empty or only its header: a flight killed before it
+    logged its start) is an empty list."""
     if not path.exists() or (path.is_file() and path.stat().st_size == 0):
         return []
-    _, records = _records(path, (STEP_COLUMNS,))
+    _, records = _records(path, (STEP_COLUMNS, STEP_COLUMNS_V1))
     out = []
     for where, rec in records:
         rec["step"] = _int(rec["step"], "step", where)
@@ -224,6 +242,8 @@ def read_steps(path: Path) -> list[dict[str, Any]]:
                 raise ResumeError(f"{where}: {key} is not finite")
         for key in ("rng_state", "belief_state"):
             rec[key] = _json_object(rec[key], key, where)
+        rec["telemetry_rejected"] = _counts(rec.get("telemetry_rejected", ""),
+                                            "telemetry_rejected", where)
         out.append(rec)
     return out
 
@@ -293,9 +313,13 @@ def load_resume(run_dir: str | Path) -> ResumeState:
     start = Pose(steps[0]["end_x"], steps[0]["end_y"], steps[0]["end_heading"]) if steps \
         else None
     last = steps[-1] if steps else {"rng_state": None, "belief_state": None}
+    telemetry: Counter = Counter()
+    for s in steps:
+        telemetry.update(s["telemetry_rejected"])
     return ResumeState(step=max(done, 0), start=start, steps=finished,
                        cut=LoggedReadings.of(cut) if cut else None, rows=len(obs),
-                       rng_state=last["rng_state"], belief_state=last["belief_state"])
+                       rng_state=last["rng_state"], belief_state=last["belief_state"],
+                       telemetry_rejected=dict(telemetry))
 
 
 # --- run.json ------------------------------------------------------------------------------------
