@@ -9,7 +9,8 @@ dependency: prctl(2) through ctypes, and the parent's pid.
   its main thread (`from_main_thread`), and it does not exist off Linux.
 - `parent_gone(parent_pid)`: for a child with a loop of its own (the setpoint worker),
   which must do something first (land the vehicle) rather than be killed.
-- `sigint_ignored()`: children started in it ignore Ctrl-C; the parent handles it.
+- `sigint_ignored()`: children started in it ignore Ctrl-C; the parent handles it, a
+  Ctrl-C during the start included (held, then delivered).
 
 The rerun recorder needs neither: it reads its parent's pipe, whose end closing is its
 parent's death, and it then finishes its file (flight.output.rerun_logger). The resource
@@ -73,17 +74,30 @@ def started_from_main_thread() -> bool:
 @contextlib.contextmanager
 def sigint_ignored() -> Iterator[None]:
     """Start child processes inside this block: they begin with SIGINT ignored (a
-    disposition exec keeps, and Python then installs no KeyboardInterrupt handler), so that
-    a Ctrl-C at the terminal, which reaches the whole process group, is the parent's alone
-    to handle, even during the children's start-up. The parent ignores SIGINT for the
-    block's length too (a process start: milliseconds), so keep it to the start alone; a
-    signal mask cannot hold the Ctrl-C instead, since starting a process clears it.
-    Main thread only (signal.signal's rule); elsewhere the block does nothing."""
+    disposition exec keeps, and Python then installs no KeyboardInterrupt handler) and
+    blocked, so that a Ctrl-C at the terminal, which reaches the whole process group, is
+    the parent's alone to handle, even during the children's start-up.
+
+    The parent ignores SIGINT for the block's length too (its children inherit that), but
+    with SIGINT blocked first: a Ctrl-C meanwhile stays pending (Linux never discards a
+    blocked signal, even an ignored one) and is delivered to the parent's own handler when
+    the block ends, so a single Ctrl-C always ends the command. multiprocessing's resource
+    tracker unblocks SIGINT after starting itself (on the first spawned process), which
+    would drop a pending one: it is started before the block, where its own guard holds a
+    Ctrl-C for the parent's handler. Main thread only (signal.signal's rule); elsewhere
+    the block does nothing."""
     if not started_from_main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
-        yield
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held Ctrl-C is delivered now

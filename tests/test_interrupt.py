@@ -1,7 +1,8 @@
 """Ctrl-C at any moment (issue 17): at most two lines, exit status 130, what was written
 kept, no child left. The SIGINT goes to the command's whole process group, as a terminal's
 Ctrl-C does (its children get it too), at moments chosen by events: the command's children
-appearing in /proc (worker start-up), its first progress line (mid-flight, mid-experiment)."""
+appearing in /proc (worker start-up), its first progress line (mid-flight, mid-experiment),
+or the very start of each of its processes (a hook in multiprocessing's process start)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ import signal
 import subprocess
 import sys
 import time
+
+import pytest
 
 from flight.interrupt import EXIT_INTERRUPTED, INTERRUPTED
 from tests.support import alive, descendants, small_mission
@@ -99,3 +102,74 @@ def test_ctrl_c_mid_experiment_keeps_the_finished_runs(tmp_path):
     records = [json.loads(line) for line in
                (tmp_path / "exp" / "results" / "trials.jsonl").read_text().splitlines()]
     assert records and all("planner" in r for r in records)
+
+
+# `bopomdp ARGS` with multiprocessing's process start (util.spawnv_passfds: the resource
+# tracker's, each pool worker's, the recorder's) wrapped: the START-th start Ctrl-Cs the
+# command's group (its own session) just BEFORE or AFTER the fork, so the signal lands in
+# the milliseconds a process is being started, at each start in turn: an event, no timing.
+CTRL_C_AT_START = """
+import os, signal, sys
+from multiprocessing import util
+start, when, calls, real = int(sys.argv[1]), sys.argv[2], [0], util.spawnv_passfds
+def spawn(*args):
+    calls[0] += 1
+    if calls[0] == start and when == "before":
+        os.killpg(0, signal.SIGINT)
+    pid = real(*args)
+    if calls[0] == start and when == "after":
+        os.killpg(0, signal.SIGINT)
+    return pid
+util.spawnv_passfds = spawn
+from flight.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+@pytest.mark.parametrize("command, starts", [
+    (["experiment", "--trials", "2", "--steps", "3", "--workers", "2"], 3),
+    (["fly", "--link", "kinematic", "--steps", "3"], 2),
+])
+def test_one_ctrl_c_while_any_process_starts_ends_the_command(tmp_path, command, starts,
+                                                               when):
+    """The starts: the resource tracker, then the experiment's two workers or the flight's
+    recorder. Every Ctrl-C ends the command (it used to be dropped while a worker started:
+    the experiment then ran to the end)."""
+    if command[0] == "fly":
+        command = [*command, "--config", small_mission(tmp_path)]
+    for start in range(1, starts + 1):
+        proc = subprocess.Popen([sys.executable, "-c", CTRL_C_AT_START, str(start), when,
+                                 *command, "--out", f"run{start}"], cwd=tmp_path,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)
+        out, _ = proc.communicate(timeout=GUARD_S)
+        children = descendants(proc.pid)  # none should be left: the group's are checked
+        assert proc.returncode == EXIT_INTERRUPTED, f"start {start} {when}: {out}"
+        assert "Traceback" not in out and "KeyboardInterrupt" not in out, out
+        lines = [line for line in out.splitlines()
+                 if line.strip() and not PROGRESS.match(line)]
+        assert 1 <= len(lines) <= 2 and lines[-1] == INTERRUPTED, out
+        assert not children, children
+        _no_process_left_in_group(proc.pid)
+
+
+def _no_process_left_in_group(pgid: int) -> None:
+    """Wait (polling /proc, a guard against a hang only) until no process of the process
+    group `pgid` lives: the command's children, re-parented once it exited, included."""
+    deadline = time.monotonic() + GUARD_S
+    while time.monotonic() < deadline:
+        left = [pid for pid in map(int, filter(str.isdigit, os.listdir("/proc")))
+                if alive(pid) and _pgid(pid) == pgid]
+        if not left:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"processes of the interrupted command live on: {left}")
+
+
+def _pgid(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return int(fh.read().rpartition(")")[2].split()[3])  # field 5: pgrp
+    except (OSError, ValueError, IndexError):
+        return None
