@@ -150,3 +150,83 @@ def test_a_full_log_on_mavlink_holds_then_lands_the_vehicle(tmp_path):
     assert {int(row[0]) for row in capped[1:]} < set(range(1, 9))  # stopped early
     # The vehicle was told to land (MAV_CMD_NAV_LAND, 21), the failsafes' own path.
     assert any(c[1] == 21 for c in json.loads(stats.read_text())["command_log"])
+
+
+def _without(rows: list[list[str]], columns: tuple[str, ...]) -> list[list[str]]:
+    """CSV rows without the named columns (header first)."""
+    keep = [i for i, name in enumerate(rows[0]) if name not in columns]
+    return [[row[i] for i in keep] for row in rows]
+
+
+def test_a_full_step_log_is_a_failsafe_that_keeps_every_row(tmp_path):
+    # One reading an action (~95 B of observations.csv) against a ~500 B steps.csv row
+    # (the planner's random state, the belief's): steps.csv is the log that fills.
+    config = small_mission(tmp_path, samples_per_action=1)
+    fly = ["fly", "--link", "kinematic", "--steps", "5", "--config", config, "--rerun", "off",
+           "--quiet"]
+    full = limited_bopomdp([*fly, "--out", str(tmp_path / "full")])
+    assert full.returncode == 0, full.stderr
+    # 1.6 kB: the header, the start row and two steps' rows (~1.3 kB), not a third.
+    done = limited_bopomdp([*fly, "--out", str(tmp_path / "capped")], file_size=1600)
+    assert done.returncode == EXIT_FAILSAFE, done.stderr
+    line = _one_line(done.stderr)
+    assert "failsafe disk_full" in line and "writing steps.csv: File too large (EFBIG)" in line
+    assert "landed" in line and "--resume" in line
+    wall = ("planning_time_s", "fit_time_s")  # this machine's times, not the flight's
+    capped = _rows(tmp_path / "capped" / "steps.csv")
+    reference = _rows(tmp_path / "full" / "steps.csv")
+    assert all(len(row) == len(capped[0]) for row in capped)  # no torn row
+    assert 1 < len(capped) - 1 < 5  # stopped early, after a step or more
+    assert _without(capped, wall) == _without(reference, wall)[:len(capped)]  # intact
+    # The refused step's readings were logged before its row: kept, as the full flight's.
+    readings = _rows(tmp_path / "capped" / "observations.csv")
+    assert readings == _rows(tmp_path / "full" / "observations.csv")[:len(readings)]
+    assert int(readings[-1][0]) == len(capped) - 1  # the step whose row was refused
+    # With room again, --resume flies the rest: the uninterrupted flight's files.
+    resumed = limited_bopomdp(["fly", "--resume", str(tmp_path / "capped"), "--rerun", "off",
+                               "--quiet"])
+    assert resumed.returncode == 0, resumed.stderr
+    assert ((tmp_path / "capped" / "observations.csv").read_bytes()
+            == (tmp_path / "full" / "observations.csv").read_bytes())
+    assert _without(_rows(tmp_path / "capped" / "steps.csv"), wall) == _without(reference, wall)
+
+
+EXPERIMENT = ["experiment", "--trials", "2", "--steps", "3", "--workers", "1", "--quiet"]
+EXPERIMENT_FILES = ("trials.csv", "trial_metrics.csv", "table1.md")  # no wall times in them
+
+
+def _records(path) -> list[dict]:
+    """results/trials.jsonl's records without their wall times."""
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k != "planning_time_s"} for r in records]
+
+
+def test_a_full_disk_stops_an_experiment_safely_and_it_resumes(tmp_path):
+    """A results log the disk refuses: the experiment stops (exit EXIT_DISK_FULL), the log
+    holds whole records of the runs finished before, one line says how to resume; resumed
+    with room, the files are the uninterrupted run's. One worker: records in job order."""
+    from flight.experiments.run import EXIT_DISK_FULL
+
+    full = limited_bopomdp([*EXPERIMENT, "--out", str(tmp_path / "full")])
+    assert full.returncode == 0, full.stderr
+    reference = _records(tmp_path / "full" / "results" / "trials.jsonl")
+    assert len(reference) == 10  # five planners, two trials
+    # 3 kB: config.json (1.2 kB) and two or three ~750 B records, not all ten. Then 10 kB:
+    # the whole log (7.4 kB) and trials.csv (3 kB), not summary.json (14 kB).
+    for cap, name, stopped in ((3000, "results/trials.jsonl", True),
+                               (10_000, "summary.json", False)):
+        out = tmp_path / f"capped{cap}"
+        done = limited_bopomdp([*EXPERIMENT, "--out", str(out)], file_size=cap)
+        assert done.returncode == EXIT_DISK_FULL, done.stderr
+        line = _one_line(done.stderr)
+        assert f"writing {name}" in line and "File too large (EFBIG)" in line, line
+        assert f"--resume {out}" in line and "Traceback" not in done.stderr
+        log = (out / "results" / "trials.jsonl").read_text()
+        assert log.endswith("\n")  # whole up to its last record
+        records = _records(out / "results" / "trials.jsonl")
+        assert records == reference[:len(records)] and records  # what ran is kept
+        assert (len(records) < len(reference)) == stopped
+        resumed = limited_bopomdp(["experiment", "--resume", str(out), "--quiet"])
+        assert resumed.returncode == 0, resumed.stderr
+        for file in EXPERIMENT_FILES:
+            assert (out / file).read_bytes() == (tmp_path / "full" / file).read_bytes(), file

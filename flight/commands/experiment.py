@@ -26,7 +26,7 @@ from flight.experiments.config import (
 from flight.experiments.executors import RunOptions
 from flight.experiments.outputs import display_name, format_interval
 from flight.experiments.plan import RunPlan, read_plan
-from flight.experiments.run import run_plan
+from flight.experiments.run import EXIT_DISK_FULL, DiskFullStop, run_plan
 from flight.mission.config import LEARNING_FLAGS, MissionConfig
 from flight.output.run_folder import open_folder
 
@@ -132,7 +132,8 @@ def plan_from_args(args: argparse.Namespace) -> tuple[RunPlan, str | None, bool]
 
 def run(args: argparse.Namespace) -> int:
     """Run `bopomdp experiment`; returns the exit status (1 if some run failed after its
-    retries: every other run finished and its files are written)."""
+    retries: every other run finished and its files are written; EXIT_DISK_FULL when a
+    full disk stopped it, every finished run saved, in one line)."""
     if args.figure == "behaviour" and args.resume is None and args.sweep is None:
         config = experiment_from_args(args)
         folder = open_folder(args.out, "behaviour")
@@ -144,8 +145,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {folder.path / FIGURE}")
         return 0
     plan, out, resume = plan_from_args(args)
-    folder, result = run_plan(plan, out, options_from_args(args), progress=not args.quiet,
-                              resume=resume)
+    try:
+        folder, result = run_plan(plan, out, options_from_args(args),
+                                  progress=not args.quiet, resume=resume)
+    except DiskFullStop as exc:
+        print(f"bopomdp: error: {exc}", file=sys.stderr)
+        return EXIT_DISK_FULL
     if plan.sweep is not None:
         print(f"wrote {len(plan.cells)} cells and {folder}/sweep.md, sweep.csv, sweep.json "
               f"in {result['wall_time_s']:.1f} s")

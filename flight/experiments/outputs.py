@@ -172,7 +172,11 @@ def write_cell(folder: Path, config: ExperimentConfig, results: Sequence[TrialRe
     write_json(folder / "summary.json", summary)
     write_atomic(folder / "table1.md", table1_markdown(summary))
     tmp = folder / ".accumulated_reward.tmp.png"
-    plot_accumulated_reward(tmp, config, results)
+    try:
+        plot_accumulated_reward(tmp, config, results)
+    except BaseException:  # a full disk, say: no half picture left behind
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, folder / "accumulated_reward.png")
     return summary
 

@@ -41,11 +41,21 @@ from flight.experiments.results import (
 )
 from flight.experiments.trial import TrialResult, build_terrain
 from flight.mission.build import check_altitude
-from flight.output.durable import jsonable, write_json
+from flight.output.durable import disk_full, jsonable, os_error_text, write_json
 from flight.output.progress import Progress
 from flight.output.run_folder import RunFolder, open_folder
 
 Records = dict[tuple[str, str, int], dict[str, Any]]
+
+
+class DiskFullStop(RuntimeError):
+    """A full disk refused the results log or the experiment's files: the run stopped
+    (its workers too), every finished run is in the results log, whole up to its last
+    record; `--resume` once there is space runs the rest and writes the files. Not an
+    OSError: the command says it in one line and exits EXIT_DISK_FULL, not as bad input."""
+
+
+EXIT_DISK_FULL = 3  # as a flight's full-disk failsafe: stopped safely, resume once there is room
 
 
 class TrialFailure(RuntimeError):
@@ -182,7 +192,15 @@ def run_plan(plan: RunPlan, out: str | Path | None, options: RunOptions | None =
         raise
     with contextlib.ExitStack() as stack:
         stack.push(executor)
-        record_plan(plan, out)
+        try:
+            record_plan(plan, out)
+        except OSError as exc:
+            if not disk_full(exc):
+                raise
+            if not resume:
+                folder.discard()
+            raise DiskFullStop(f"a full disk stopped the experiment before its first run: "
+                               f"writing {CONFIG_FILE}: {os_error_text(exc)}") from None
         log = ResultsLog(out / RESULTS_FILE)
         stack.callback(log.close)
         t0 = time.perf_counter()
@@ -193,7 +211,29 @@ def run_plan(plan: RunPlan, out: str | Path | None, options: RunOptions | None =
             sys.stderr.write(f"{open_bar}experiment: interrupted; every finished run is saved in "
                              f"{out} (continue with: bopomdp experiment --resume {out})\n")
             raise
+        except OSError as exc:
+            if not disk_full(exc):
+                raise
+            raise _stopped(exc, RESULTS_FILE, out, "every finished run is saved") from None
         wall = time.perf_counter() - t0
+    try:
+        return out, _write_outputs(plan, out, records, wall, workers, options)
+    except OSError as exc:
+        if not disk_full(exc):
+            raise
+        name = Path(exc.filename).name if exc.filename else "the experiment's files"
+        raise _stopped(exc, name, out, f"every run is saved in {RESULTS_FILE}") from None
+
+
+def _stopped(exc: OSError, name: str | Path, out: Path, kept: str) -> DiskFullStop:
+    return DiskFullStop(f"a full disk stopped the experiment: writing {name}: "
+                        f"{os_error_text(exc)}; {kept} in {out}; continue with: bopomdp "
+                        f"experiment --resume {out} once there is space")
+
+
+def _write_outputs(plan: RunPlan, out: Path, records: Records, wall: float, workers: int,
+                   options: RunOptions) -> dict[str, Any]:
+    """Every cell's files and, for a sweep, the sweep's; returns run_plan's summary."""
     summaries: dict[str, dict[str, Any]] = {}
     all_failures = []
     for cell in plan.cells:
@@ -206,7 +246,7 @@ def run_plan(plan: RunPlan, out: str | Path | None, options: RunOptions | None =
         summaries[cell.name] = write_cell(out / cell.name if cell.name else out, cell.config,
                                           results, failures, wall, workers, options.executor)
     if plan.sweep is None:
-        return out, summaries[""]
+        return summaries[""]
     rows = sweep_rows(plan.cells, summaries)
     claims = {name: {"claims": summary["claims"],
                      "rmse_ratio_random_bopomdp": summary["rmse_ratio_random_bopomdp"],
@@ -216,7 +256,7 @@ def run_plan(plan: RunPlan, out: str | Path | None, options: RunOptions | None =
                     "sweep": plan.sweep.to_dict(), "wall_time_s": wall, "workers": workers,
                     "executor": options.executor})
     write_sweep(out, rows, doc, plan.sweep)
-    return out, {**doc, "cells": summaries}
+    return {**doc, "cells": summaries}
 
 
 def run_experiment(config: ExperimentConfig, out: str | Path, progress: bool = True,

@@ -25,7 +25,6 @@ column is in docs/formats.md.
 from __future__ import annotations
 
 import csv
-import errno
 import io
 import json
 import math
@@ -33,7 +32,7 @@ from pathlib import Path
 
 from flight.links.failsafe import FailsafeError
 from flight.links.protocol import RangeSamples
-from flight.output.durable import AppendLog, os_error_text, write_atomic
+from flight.output.durable import DISK_FULL_ERRNOS, AppendLog, os_error_text, write_atomic
 from planner.actions import Pose
 
 OBSERVATION_COLUMNS = ("step", "t", "x", "y", "z", "range_m", "valid")
@@ -44,8 +43,6 @@ STEP_COLUMNS = ("step", "decision", "action_end_x", "action_end_y", "action_end_
 # steps.csv before it logged the telemetry refusals (still read and continued as it is).
 STEP_COLUMNS_V1 = STEP_COLUMNS[:-1]
 
-
-DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
 class LogMismatch(ValueError):

@@ -19,6 +19,14 @@ from typing import Any
 
 import numpy as np
 
+# What a full disk looks like to a write: no space, past the file-size limit, past a quota.
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether `exc` is a write refused by a full disk (DISK_FULL_ERRNOS)."""
+    return isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS
+
 
 def os_error_text(exc: OSError) -> str:
     """'File too large (EFBIG)': the OS's words and the errno's name."""
@@ -74,7 +82,10 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
             fh.write(data.encode() if isinstance(data, str) else data)
             fh.flush()
             os.fsync(fh.fileno())
-    except BaseException:  # a full disk, say: leave no half-written temporary behind
+    except OSError as exc:  # a full disk, say: leave no half-written temporary behind
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(path)) from None  # name the target
+    except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, path)
