@@ -1,8 +1,8 @@
 """Children die with their parent (issue 17): after a SIGKILL of `bopomdp experiment`'s
 driver or of `bopomdp fly`, which runs no clean-up, no process they started lives on (pool
-workers, multiprocessing's resource tracker, the rerun recorder, the MAVLink setpoint
-worker). Each kill is timed by an event the command prints (its first progress line), and
-the children are waited for by polling /proc."""
+workers, multiprocessing's resource tracker, a private Ray's processes, the rerun recorder,
+the MAVLink setpoint worker). Each kill is timed by an event the command prints (its first
+progress line), and the children are waited for by polling /proc."""
 
 from __future__ import annotations
 
@@ -34,19 +34,22 @@ def _wait_for_line(proc: subprocess.Popen, prefix: str) -> None:
     raise AssertionError(f"the command ended before printing {prefix!r}:\n{''.join(seen)}")
 
 
-def _kill_and_check_children(proc: subprocess.Popen, expected: int) -> None:
-    """SIGKILL `proc`; fail unless its `expected` or more children all exit."""
+def _kill_and_check_children(proc: subprocess.Popen, expected: int,
+                             within_s: float = GONE_WITHIN_S) -> set[int]:
+    """SIGKILL `proc`; fail unless its `expected` or more children all exit (polled: the
+    event is the last one gone, `within_s` a bound against a hang). Their pids."""
     children = descendants(proc.pid)
     assert len(children) >= expected, children
     proc.kill()
     proc.wait()
     proc.stdout.close()
-    deadline = time.monotonic() + GONE_WITHIN_S
+    deadline = time.monotonic() + within_s
     while any(alive(pid) for pid in children) and time.monotonic() < deadline:
         time.sleep(0.2)
     survivors = {pid: open(f"/proc/{pid}/cmdline").read().replace("\0", " ")[:120]
                  for pid in children if alive(pid)}
     assert not survivors, f"children outlived their parent: {survivors}"
+    return children
 
 
 def test_an_experiments_workers_die_with_its_driver(tmp_path):
@@ -55,6 +58,24 @@ def test_an_experiments_workers_die_with_its_driver(tmp_path):
                    "--out", "exp"], tmp_path)
     _wait_for_line(proc, "experiment: ")  # a run finished: the workers are up
     _kill_and_check_children(proc, expected=3)  # two workers and the resource tracker
+
+
+# Ray's agents left to themselves outlive a SIGKILLed driver by 60 s and more (they report
+# the raylet's death to the dead GCS, with a 60 s timeout: measured 2 of 9 processes alive
+# after 60 s). The wait is an event wait, polled; its bound, half of that, is what tells
+# the reaper (every process gone within 1 s on this loaded machine) from Ray's own exit.
+RAY_GONE_WITHIN_S = 30.0
+
+
+def test_a_private_rays_processes_die_with_the_experiments_driver(tmp_path):
+    proc = _start(["experiment", "--executor", "ray", "--trials", "4", "--steps", "10",
+                   "--workers", "2", "--out", "exp"], tmp_path)
+    _wait_for_line(proc, "experiment: ")  # a run finished: Ray and its workers are up
+    children = descendants(proc.pid)
+    names = {open(f"/proc/{pid}/cmdline").read() for pid in children if alive(pid)}
+    # The GCS, the raylet, its agents, two task workers: Ray's, not only its workers.
+    assert any("raylet" in n for n in names) and any("Agent" in n for n in names), names
+    _kill_and_check_children(proc, expected=5, within_s=RAY_GONE_WITHIN_S)
 
 
 def test_a_flights_recorder_dies_with_it(tmp_path):

@@ -44,6 +44,8 @@ from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
 from flight.lifeline import die_with_parent, sigint_ignored, started_from_main_thread
 from flight.limits import MAX_RETRIES, MAX_WORKERS
+from flight.reaper import ENV as REAPER_ENV
+from flight.reaper import Reaper
 
 EXECUTORS = ("local", "ray")
 FAIL_ENV = "BOPOMDP_FAIL_TRIAL"
@@ -278,7 +280,8 @@ class RayExecutor:
     """One Ray task per job (num_cpus=1). Joins the Ray session this process already has,
     else connects to `address` (auto, ray://HOST:PORT) or starts a private local Ray with
     `workers` CPUs; shuts Ray down on exit only if it started it. With `workers` set, at
-    most that many jobs are in flight."""
+    most that many jobs are in flight. A private Ray's processes die with this driver,
+    SIGKILLed or not (flight.reaper); a cluster's are the cluster's."""
 
     name = "ray"
 
@@ -291,6 +294,7 @@ class RayExecutor:
         self._remote: Any = None
         self._started = False
         self._refs: list[Any] = []
+        self._reaper: Reaper | None = None
 
     def __enter__(self) -> RayExecutor:
         try:
@@ -311,7 +315,7 @@ class RayExecutor:
             try:
                 if self.address is not None and self.address.startswith("ray://"):
                     kwargs.pop("include_dashboard")  # not a client option
-                ray.init(address=self.address, **kwargs)
+                self._init(kwargs)
             except ImportError as exc:  # ray:// needs the client extra (grpcio)
                 raise ConfigError(f"cannot connect to Ray at {self.address}: {exc} (Ray "
                                   f"client addresses need: pip install 'ray[client]')"
@@ -327,11 +331,35 @@ class RayExecutor:
             runtime_env={"env_vars": dict(THREAD_ENV)})
         return self
 
+    def _init(self, kwargs: dict[str, Any]) -> None:
+        """ray.init; a private Ray (no address) is started marked for a Reaper, so that
+        its processes die with this driver even when it is SIGKILLed (flight.reaper)."""
+        if self.address is not None:
+            self._ray.init(address=self.address, **kwargs)
+            return
+        reaper = Reaper().__enter__()
+        saved = os.environ.get(REAPER_ENV)
+        os.environ.update(reaper.mark)  # Ray's processes inherit it as they start
+        try:
+            self._ray.init(**kwargs)
+        except BaseException:
+            reaper.__exit__(None, None, None)
+            raise
+        finally:
+            if saved is None:
+                os.environ.pop(REAPER_ENV, None)
+            else:
+                os.environ[REAPER_ENV] = saved
+        self._reaper = reaper
+
     def __exit__(self, *exc: Any) -> None:
         self.cancel()
         if self._started:
             self._ray.shutdown()
             self._started = False
+        if self._reaper is not None:
+            self._reaper.__exit__(None, None, None)  # Ray is down: disarm it
+            self._reaper = None
 
     def submit(self, task: Task) -> Any:
         ref = self._remote.remote(task)
