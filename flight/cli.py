@@ -276,19 +276,25 @@ def _faults_parser(sub) -> None:
                     "seeds, each a short defended twin mission against the fault-free one: "
                     "faults.csv, faults.md and one sub-folder of logs per run, named by "
                     "its case (docs/faults.md). Faults: " + describe_faults().replace("%", "%%"))
-    faults.add_argument("--seeds", type=int, default=3, help="seeds per case (default 3)")
-    faults.add_argument("--steps", type=int, default=8, help="actions per mission (default 8)")
-    faults.add_argument("--iterations", type=int, default=20,
+    faults.add_argument("--seeds", type=int, default=None, help="seeds per case (default 3)")
+    faults.add_argument("--steps", type=int, default=None,
+                        help="actions per mission (default 8)")
+    faults.add_argument("--iterations", type=int, default=None,
                         help="MCTS iterations per decision (default 20)")
-    faults.add_argument("--depth", type=int, default=2, help="MCTS look-ahead (default 2)")
+    faults.add_argument("--depth", type=int, default=None,
+                        help="MCTS look-ahead (default 2)")
     faults.add_argument("--fault", action="append", default=None, metavar="NAME[:PARAMS]",
                         help="run only these cases (repeatable; default: every fault at "
                              "two strengths, plus a 30 s tracking loss)")
-    faults.add_argument("--clearance", type=float, default=0.15,
+    faults.add_argument("--clearance", type=float, default=None,
                         help="a true clearance over the terrain below this is a crash, m "
                              "(default 0.15: the frame's half height plus margin)")
     faults.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     faults.add_argument("--out", default=None, help="output folder (default runs/faults-TIME)")
+    faults.add_argument("--resume", default=None, metavar="DIR",
+                        help="continue the campaign in DIR (killed, or stopped by Ctrl-C): "
+                             "run only what it had not finished, then write its tables; a "
+                             "flag that would change the campaign is refused")
     faults.add_argument("--doc", default=None, metavar="MD",
                         help="also write the table into this markdown file between "
                              "<!-- campaign --> and <!-- /campaign --> (docs/faults.md)")

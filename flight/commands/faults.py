@@ -1,5 +1,7 @@
 """`bopomdp faults`: the fault campaign (flight.experiments.campaign) into a run folder:
-faults.csv and faults.md, and one sub-folder of logs per run, named by its case."""
+faults.csv and faults.md, and one sub-folder of logs per run, named by its case; campaign.json
+and runs.jsonl (flight.experiments.campaign_record), from which `--resume DIR` runs
+what a killed campaign had not finished, then writes the tables an unkilled one writes."""
 
 from __future__ import annotations
 
@@ -23,32 +25,94 @@ from flight.experiments.campaign import (
     tabulate,
     write_doc,
 )
+from flight.experiments.campaign_record import (
+    CAMPAIGN_FILE,
+    OUTCOMES_FILE,
+    CampaignSpec,
+    OutcomeLog,
+)
 from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.output.durable import write_atomic
-from flight.output.run_folder import open_folder
+from flight.output.run_folder import RunFolder, open_folder
 from twin.faults import parse_fault
+
+DEFAULTS = {"seeds": 3, "steps": 8, "iterations": 20, "depth": 2, "clearance": 0.15}
+
+
+def campaign_from_args(args: argparse.Namespace,
+                       recorded: CampaignSpec | None = None) -> CampaignSpec:
+    """The campaign the flags ask for: each flag given, else the recorded campaign's value
+    (a resume), else its default (DEFAULTS; the cases: default_cases)."""
+    def value(name: str):
+        given = getattr(args, name)
+        if given is not None:
+            return given
+        return getattr(recorded, name) if recorded is not None else DEFAULTS[name]
+
+    limits = {"seeds": MAX_TRIALS, "steps": MAX_STEPS, "iterations": MAX_ITERATIONS,
+              "depth": MAX_DEPTH}
+    for name, high in limits.items():
+        integer(1, high=high).check(f"--{name}", value(name))
+    clearance = value("clearance")
+    if not (math.isfinite(clearance) and clearance >= 0):
+        raise ConfigError(f"--clearance must be >= 0 m, got {clearance}")
+    if args.fault:
+        cases = tuple(str(parse_fault(f)) for f in args.fault)
+    elif recorded is not None:
+        cases = recorded.cases
+    else:
+        cases = tuple(str(c) for c in default_cases())
+    return CampaignSpec(cases, value("seeds"), value("steps"), value("iterations"),
+                        value("depth"), float(clearance))
+
+
+def open_campaign(args: argparse.Namespace) -> tuple[RunFolder, CampaignSpec, OutcomeLog]:
+    """The campaign's folder (locked), its spec and its results log: a new campaign's into a
+    folder that holds none, or with --resume the recorded one's, the flags checked
+    against it and every logged run against its plan."""
+    if args.resume is not None:
+        if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
+            raise ConfigError(f"--out {args.out} differs from --resume {args.resume}")
+        folder = open_folder(args.resume, "faults")
+        recorded = CampaignSpec.read(folder.path)
+        spec = campaign_from_args(args, recorded)
+        spec.check_resumes(recorded, folder.path)
+        log = OutcomeLog(folder.path)
+        log.check_planned({(c, s) for c in ("none", *spec.cases) for s in range(spec.seeds)},
+                          folder.path)
+        return folder, spec, log
+    spec = campaign_from_args(args)
+    folder = open_folder(args.out, "faults")
+    out = folder.path
+    if (out / CAMPAIGN_FILE).exists() or (out / OUTCOMES_FILE).exists():
+        raise ConfigError(f"{out} already holds a campaign: resume it with --resume {out}, "
+                          f"or choose another --out")
+    try:
+        spec.write(out)
+        return folder, spec, OutcomeLog(out)
+    except BaseException:
+        folder.discard()
+        raise
 
 
 def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
-    """Run the campaign; returns the exit status."""
-    limits = {"seeds": MAX_TRIALS, "steps": MAX_STEPS, "iterations": MAX_ITERATIONS,
-              "depth": MAX_DEPTH, "workers": MAX_WORKERS}
-    for name, high in limits.items():
-        integer(1, high=high).check(f"--{name}", getattr(args, name))
-    if not (math.isfinite(args.clearance) and args.clearance >= 0):
-        raise ConfigError(f"--clearance must be >= 0 m, got {args.clearance}")
-    cases = (tuple(parse_fault(f) for f in args.fault) if args.fault else default_cases())
-    folder = open_folder(args.out, "faults")
+    """Run (or resume) the campaign; returns the exit status."""
+    integer(1, high=MAX_WORKERS).check("--workers", args.workers)
+    folder, spec, log = open_campaign(args)
     out = folder.path
-    seeds = list(range(args.seeds))
+    cases = tuple(parse_fault(c) for c in spec.cases)
+    seeds = list(range(spec.seeds))
     t0 = time.perf_counter()
     try:
-        outcomes = run_campaign(cases, seeds, args.steps, args.iterations, args.depth,
-                                args.clearance, out, args.workers, progress=not args.quiet)
-    except BaseException:
-        if not any(out.iterdir()):
-            folder.discard()
+        outcomes = run_campaign(cases, seeds, spec.steps, spec.iterations, spec.depth,
+                                spec.clearance, out, args.workers, progress=not args.quiet,
+                                log=log)
+    except KeyboardInterrupt:
+        print(f"faults: interrupted; every finished run is saved in {out} (continue with: "
+              f"bopomdp faults --resume {out})", file=sys.stderr)
         raise
+    finally:
+        log.close()
     rows = tabulate(cases, outcomes, seeds)
     base = [outcomes[("none", s)] for s in seeds]
     md = markdown(rows, float(np.mean([b.rmse for b in base])))

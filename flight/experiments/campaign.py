@@ -15,17 +15,18 @@ its case (case_folder).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from flight.experiments.campaign_record import OutcomeLog
 from flight.experiments.executors import RunOptions, run_tasks
 from flight.links.twin import mission_twin_link
 from flight.mission.build import build_planner, make_learner, mission_terrain
 from flight.mission.config import MissionConfig
 from flight.mission.defence import DefenceConfig
-from flight.mission.loop import OBSERVATIONS_FILE, run_mission
+from flight.mission.loop import OBSERVATIONS_FILE, STEPS_FILE, run_mission
 from flight.mission.streams import learning_stream, mission_streams, planner_index
 from flight.output.progress import Progress
 from twin.faults import FaultSpec, parse_fault
@@ -178,6 +179,11 @@ class CampaignRun:
     clearance: float
     out: str
 
+    @property
+    def key(self) -> tuple[str, int]:
+        """(fault text, seed), as its RunOutcome names it."""
+        return (str(self.fault) if self.fault else "none", self.seed)
+
     def run(self) -> RunOutcome:
         return run_one(self.fault, self.seed, self.steps, self.iterations, self.depth,
                        self.clearance, self.out)
@@ -185,19 +191,32 @@ class CampaignRun:
 
 def run_campaign(cases: tuple[FaultSpec, ...], seeds: list[int], steps: int,
                  iterations: int, depth: int, clearance: float, out: Path, workers: int,
-                 progress: bool = True) -> dict[tuple[str, int], RunOutcome]:
+                 progress: bool = True, log: OutcomeLog | None = None
+                 ) -> dict[tuple[str, int], RunOutcome]:
     """Every case (and the fault-free mission) at every seed, on a local process pool of
-    `workers`, each into its own sub-folder of `out` (case_folder); {(fault, seed): outcome}."""
-    tasks = [CampaignRun(spec, s, steps, iterations, depth, clearance,
+    `workers`, each into its own sub-folder of `out` (case_folder); {(fault, seed): outcome}.
+    log: each outcome is appended to it as its run finishes, and the runs it already holds
+    are not run again (a resumed campaign); a run without one starts afresh, the logs a
+    killed attempt left in its sub-folder removed first (it is a pure function of its
+    seed, so it writes them again as they would have been)."""
+    done_before = {} if log is None else {k: RunOutcome(**v) for k, v in log.finished.items()}
+    every = [CampaignRun(spec, s, steps, iterations, depth, clearance,
                          str(out / case_folder(spec, s))) for spec in (None, *cases)
              for s in seeds]
-    bar = Progress(len(tasks), "faults", enabled=progress, unit="flights")
+    tasks = [t for t in every if (t.key not in done_before)]
+    for task in tasks:
+        for name in (OBSERVATIONS_FILE, STEPS_FILE):
+            (Path(task.out) / name).unlink(missing_ok=True)
+    bar = Progress(len(every), "faults", enabled=progress, unit="flights",
+                   done=len(every) - len(tasks))
 
     def done(i: int, outcome: RunOutcome) -> None:
+        if log is not None:
+            log.append(asdict(outcome))
         bar.tick(f"{case_folder(tasks[i].fault, tasks[i].seed)}: {outcome.status}")
 
     results = run_tasks(RunOptions(workers=workers), tasks, done)
-    return {(r.fault, r.seed): r for r in results}
+    return {**done_before, **{(r.fault, r.seed): r for r in results}}
 
 
 def tabulate(cases: tuple[FaultSpec, ...], outcomes: dict[tuple[str, int], RunOutcome],

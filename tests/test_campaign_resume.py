@@ -1,0 +1,117 @@
+"""A fault campaign SIGKILLed mid-run and resumed (`bopomdp faults --resume DIR`) writes the
+files of a campaign never killed: faults.csv and faults.md byte for byte, every run's
+outcome, and each run's logs (the one the kill cut short is flown again from its start).
+The kill is timed by events: a run's outcome line, then the next run's first logged step."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from flight.cli import main
+from flight.experiments.campaign import case_folder
+from flight.experiments.campaign_record import OUTCOMES_FILE
+from twin.faults import parse_fault
+
+ROOT = Path(__file__).resolve().parents[1]
+SPIKES = "range-spikes:start=2,duration=3,strength=0.5"
+# Three short twin missions, one at a time (so the order of the runs is known): the
+# fault-free one, the spikes, a gust.
+CAMPAIGN = ["faults", "--seeds", "1", "--steps", "3", "--iterations", "2", "--depth", "1",
+            "--fault", SPIKES, "--fault", "wind-gust:start=2,duration=3,strength=3",
+            "--workers", "1", "--quiet"]
+TABLES = ("faults.csv", "faults.md")
+GUARD_S = 600.0  # against a hang only: the machine's two cores are shared
+
+
+def _rows(path: Path) -> int:
+    try:
+        with path.open() as fh:
+            return sum(1 for _ in fh) - 1
+    except FileNotFoundError:
+        return 0
+
+
+def _outcomes(out: Path) -> list[str]:
+    return (out / OUTCOMES_FILE).read_text().splitlines()
+
+
+def _kill_mid_second_run(out: Path) -> None:
+    """Run the campaign in a child and SIGKILL it once the first run's outcome is logged
+    and the second run has logged a step (its start row and one step: steps.csv's rows)."""
+    second = out / case_folder(parse_fault(SPIKES), 0) / "steps.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *CAMPAIGN, "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + GUARD_S
+    try:
+        while _rows(second) < 2:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "the campaign did not get to its second run"
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+
+
+def test_a_killed_campaign_resumes_to_the_unkilled_files(tmp_path, capsys):
+    reference = tmp_path / "reference"
+    assert main([*CAMPAIGN, "--out", str(reference)]) == 0
+    out = tmp_path / "killed"
+    _kill_mid_second_run(out)
+    assert not any((out / name).exists() for name in TABLES)
+    assert len(_outcomes(out)) == 1  # the fault-free run's; the spikes' was cut short
+    cut = out / case_folder(parse_fault(SPIKES), 0)
+    assert 1 < _rows(cut / "steps.csv") < 4  # its logs stop mid-flight
+
+    assert main(["faults", "--resume", str(out), "--workers", "1", "--quiet"]) == 0
+    capsys.readouterr()
+    for name in TABLES:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert _outcomes(out) == _outcomes(reference)  # each outcome once, bit for bit
+    cases = sorted(p.name for p in reference.iterdir() if p.is_dir())
+    assert cases == sorted(p.name for p in out.iterdir() if p.is_dir()) and len(cases) == 3
+    for case in cases:  # the cut run flown again from its start, its old rows gone
+        assert ((out / case / "observations.csv").read_bytes()
+                == (reference / case / "observations.csv").read_bytes()), case
+        assert _steps(out / case) == _steps(reference / case), case
+
+
+def _steps(folder: Path) -> list[dict]:
+    """steps.csv without its wall times (this machine's, not the flight's)."""
+    with (folder / "steps.csv").open(newline="") as fh:
+        return [{k: v for k, v in r.items() if k not in ("planning_time_s", "fit_time_s")}
+                for r in csv.DictReader(fh)]
+
+
+def test_a_resume_that_changes_the_campaign_is_refused(tmp_path, capsys):
+    out = tmp_path / "c"
+    (out / "none-seed0").mkdir(parents=True)
+    (out / "campaign.json").write_text(json.dumps(
+        {"cases": [SPIKES], "seeds": 1, "steps": 3, "iterations": 2, "depth": 1,
+         "clearance": 0.15}))
+    assert main(["faults", "--resume", str(out), "--steps", "4", "--seeds", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "steps (3 recorded, 4 now)" in err and "seeds (1 recorded, 2 now)" in err
+    assert len(err.splitlines()) == 1
+    # A new campaign into it: refused, naming --resume.
+    assert main([*CAMPAIGN, "--out", str(out)]) == 2
+    assert f"--resume {out}" in capsys.readouterr().err
+    # An outcome line of a run it does not plan: one line naming it.
+    (out / OUTCOMES_FILE).write_text(json.dumps(
+        {"fault": "wind-gust", "seed": 0, "status": "completed", "rejected": 0,
+         "produced": 1, "logged": 1, "rmse": 0.5, "min_clearance": 1.0}) + "\n")
+    assert main(["faults", "--resume", str(out)]) == 2
+    assert "does not plan" in capsys.readouterr().err
+    (out / OUTCOMES_FILE).write_text('{"fault": "none"}\n')
+    assert main(["faults", "--resume", str(out)]) == 2
+    assert "line 1 is not a run's outcome" in capsys.readouterr().err
