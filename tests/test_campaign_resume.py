@@ -115,3 +115,34 @@ def test_a_resume_that_changes_the_campaign_is_refused(tmp_path, capsys):
     (out / OUTCOMES_FILE).write_text('{"fault": "none"}\n')
     assert main(["faults", "--resume", str(out)]) == 2
     assert "line 1 is not a run's outcome" in capsys.readouterr().err
+
+
+def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
+    """A file-size cap (a full disk) in a child `bopomdp faults`: first under a run's own
+    logs (its observations.csv, ~1 kB for 1 step, past a 600 B cap), then under the outcome
+    log (1.1 kB: each run's ~900 B logs fit, not six ~220 B outcome lines). Each stops the
+    campaign with EXIT_DISK_FULL and one line; resumed with room, the unkilled files."""
+    from flight.experiments.run import EXIT_DISK_FULL
+    from tests.support import limited_bopomdp
+
+    campaign = [*CAMPAIGN[:CAMPAIGN.index("--steps") + 1], "1",
+                *CAMPAIGN[CAMPAIGN.index("--steps") + 2:]]
+    campaign[campaign.index("--seeds") + 1] = "2"  # six runs
+    reference = tmp_path / "reference"
+    assert limited_bopomdp([*campaign, "--out", str(reference)]).returncode == 0
+    for cap, words in ((600, "none-seed0: writing observations.csv: File too large (EFBIG)"),
+                       (1100, "writing runs.jsonl: File too large (EFBIG)")):
+        out = tmp_path / f"capped{cap}"
+        done = limited_bopomdp([*campaign, "--out", str(out)], file_size=cap)
+        assert done.returncode == EXIT_DISK_FULL, done.stderr
+        lines = [line for line in done.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("bopomdp: error: a full disk"), lines
+        assert words in lines[0] and f"--resume {out}" in lines[0], lines[0]
+        assert not (out / "faults.csv").exists()
+        kept = _outcomes(out)
+        assert kept == _outcomes(reference)[:len(kept)]  # whole lines, as the unkilled ones
+        resumed = limited_bopomdp(["faults", "--resume", str(out), "--workers", "1",
+                                   "--quiet"])
+        assert resumed.returncode == 0, resumed.stderr
+        for name in TABLES:
+            assert (out / name).read_bytes() == (reference / name).read_bytes(), name

@@ -31,8 +31,9 @@ from flight.experiments.campaign_record import (
     CampaignSpec,
     OutcomeLog,
 )
+from flight.experiments.run import EXIT_DISK_FULL
 from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
-from flight.output.durable import write_atomic
+from flight.output.durable import disk_full, os_error_text, write_atomic
 from flight.output.run_folder import RunFolder, open_folder
 from twin.faults import parse_fault
 
@@ -111,8 +112,36 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
         print(f"faults: interrupted; every finished run is saved in {out} (continue with: "
               f"bopomdp faults --resume {out})", file=sys.stderr)
         raise
+    except OSError as exc:
+        if not disk_full(exc):
+            raise
+        return _disk_full(exc, out)
     finally:
         log.close()
+    try:
+        return _write_tables(args, argv, cases, outcomes, seeds, out, time.perf_counter() - t0)
+    except OSError as exc:
+        if not disk_full(exc):
+            raise
+        return _disk_full(exc, out)
+
+
+def _disk_full(exc: OSError, out: Path) -> int:
+    """A full disk stopped the campaign: one line, EXIT_DISK_FULL (every finished run is in
+    its outcome log, whole up to its last line)."""
+    # A run's own logs (flight.experiments.campaign.run_one) say which file, in their words.
+    what = (exc.strerror if exc.filename is None
+            else f"writing {Path(exc.filename).name}: {os_error_text(exc)}")
+    print(f"bopomdp: error: a full disk stopped the campaign: {what}; every finished run is "
+          f"saved in {out}; continue with: bopomdp faults --resume {out} once there is space",
+          file=sys.stderr)
+    return EXIT_DISK_FULL
+
+
+def _write_tables(args: argparse.Namespace, argv: list[str] | None,
+                  cases: tuple, outcomes: dict, seeds: list[int], out: Path,
+                  wall_s: float) -> int:
+    """faults.csv and faults.md (and --doc's table) from every run's outcome."""
     rows = tabulate(cases, outcomes, seeds)
     base = [outcomes[("none", s)] for s in seeds]
     md = markdown(rows, float(np.mean([b.rmse for b in base])))
@@ -126,7 +155,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
     crashed_base = sum(b.status == "crashed" for b in base)
     print(md, end="")
     print(f"fault-free: {len(base)} runs, {crashed_base} crashed, {lost_base} observations "
-          f"lost; {len(outcomes)} runs in {time.perf_counter() - t0:.0f} s; wrote {out}")
+          f"lost; {len(outcomes)} runs in {wall_s:.0f} s; wrote {out}")
     if args.doc:
         cmd = "bopomdp " + shlex.join(argv if argv is not None else sys.argv[1:])
         write_doc(Path(args.doc), md, cmd)

@@ -14,6 +14,7 @@ its case (case_folder).
 
 from __future__ import annotations
 
+import errno
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -161,6 +162,8 @@ def run_one(fault: FaultSpec | None, seed: int, steps: int, iterations: int, dep
     if status != "crashed":
         link.land()
     link.close()
+    if status == "disk_full":  # not an outcome of the fault: stop the campaign (resumable)
+        raise OSError(errno.ENOSPC, f"{out.name}: {result.reason}")  # its logs' own words
     with (out / OBSERVATIONS_FILE).open() as fh:
         logged = sum(1 for _ in fh) - 1
     return RunOutcome(str(fault) if fault else "none", seed, status, rejected,
