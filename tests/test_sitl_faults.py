@@ -44,17 +44,22 @@ LATE_S = 3.0  # how late a reaction may come when the machine is loaded: the lin
 
 @contextlib.contextmanager
 def _sitl(tmp_path, *extra: str):
-    """A sitl vehicle at 5x real time on a free port; yields (link spec, stats path). The
-    stats JSON is written when the process is terminated (end of the block)."""
+    """A sitl vehicle at 5x real time on a free port; yields (link spec, stats path) once
+    the vehicle listens (its first output line says so: its start-up, seconds on a loaded
+    machine, is not the vehicle's silence). The stats JSON is written when the process is
+    terminated (end of the block)."""
     port = free_udp_port()
     stats = tmp_path / f"sitl-{port}.json"
     proc = subprocess.Popen([sys.executable, "-m", "flight.cli", "sitl", "--port", str(port),
                              "--speed", "5", "--start", "0,0", "--stats", str(stats), *extra],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
+        line = proc.stdout.readline()
+        assert line.startswith("sitl: "), f"the sitl did not start: {line}"
         yield f"mavlink://127.0.0.1:{port}", stats
     finally:
         stop_vehicle(proc)
+        proc.stdout.close()
 
 
 def _fly(tmp_path, link: str, steps: int, *extra: str) -> tuple[int, dict]:
