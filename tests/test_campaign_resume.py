@@ -119,19 +119,20 @@ def test_a_resume_that_changes_the_campaign_is_refused(tmp_path, capsys):
 
 def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
     """A file-size cap (a full disk) in a child `bopomdp faults`: first under a run's own
-    logs (its observations.csv, ~1 kB for 1 step, past a 600 B cap), then under the outcome
-    log (1.1 kB: each run's ~900 B logs fit, not six ~220 B outcome lines). Each stops the
-    campaign with EXIT_DISK_FULL and one line; resumed with room, the unkilled files."""
+    logs (its observations.csv, ~2.9 kB for 1 step of the 20 Hz rangefinder, past a 600 B
+    cap), then under the outcome log (3.6 kB: each run's logs, at most ~2.9 kB a file, fit,
+    not 24 outcome lines of ~190 B, 4.5 kB). Each stops the campaign with EXIT_DISK_FULL and
+    one line; resumed with room, the unkilled files."""
     from flight.experiments.run import EXIT_DISK_FULL
     from tests.support import limited_bopomdp
 
     campaign = [*CAMPAIGN[:CAMPAIGN.index("--steps") + 1], "1",
                 *CAMPAIGN[CAMPAIGN.index("--steps") + 2:]]
-    campaign[campaign.index("--seeds") + 1] = "2"  # six runs
+    campaign[campaign.index("--seeds") + 1] = "8"  # 24 runs
     reference = tmp_path / "reference"
     assert limited_bopomdp([*campaign, "--out", str(reference)]).returncode == 0
     for cap, words in ((600, "none-seed0: writing observations.csv: File too large (EFBIG)"),
-                       (1100, "writing runs.jsonl: File too large (EFBIG)")):
+                       (3600, "writing runs.jsonl: File too large (EFBIG)")):
         out = tmp_path / f"capped{cap}"
         done = limited_bopomdp([*campaign, "--out", str(out)], file_size=cap)
         assert done.returncode == EXIT_DISK_FULL, done.stderr

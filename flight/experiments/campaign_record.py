@@ -11,13 +11,12 @@ the tables an uninterrupted campaign writes.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 from flight.config import ConfigError, record_differences
-from flight.output.durable import AppendLog, write_json
+from flight.output.durable import AppendLog, read_json_lines, write_json
 
 CAMPAIGN_FILE = "campaign.json"
 OUTCOMES_FILE = Path("runs.jsonl")
@@ -93,19 +92,11 @@ class OutcomeLog:
         self.path = folder / OUTCOMES_FILE
         self.finished: dict[tuple[str, int], dict[str, Any]] = {}
         if self.path.exists():
-            data = self.path.read_bytes()
-            cut = data.rfind(b"\n") + 1
-            if cut < len(data):  # a partial last line: the write a kill interrupted
-                with self.path.open("r+b") as fh:
-                    fh.truncate(cut)
-                    os.fsync(fh.fileno())
-            for n, line in enumerate(data[:cut].decode(errors="replace").splitlines(), 1):
-                try:
-                    rec = json.loads(line)
-                    check_outcome(rec)
-                except ValueError as exc:
-                    raise ConfigError(f"{self.path}: line {n} is not a run's outcome: {exc}") \
-                        from None
+            try:
+                records = read_json_lines(self.path, check_outcome, "a run's outcome")
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
+            for rec in records:
                 self.finished[(rec["fault"], rec["seed"])] = rec
         self._log = AppendLog(self.path)
 

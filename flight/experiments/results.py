@@ -8,7 +8,6 @@ when the folder is resumed.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +16,7 @@ import numpy as np
 from flight.config import ConfigError
 from flight.experiments.executors import Job
 from flight.experiments.trial import TrialResult
-from flight.output.durable import AppendLog
+from flight.output.durable import AppendLog, read_json_lines
 
 RESULTS_FILE = Path("results") / "trials.jsonl"
 
@@ -84,19 +83,11 @@ class ResultsLog:
         self.path = Path(path)
         self.finished: dict[tuple[str, str, int], dict[str, Any]] = {}
         if self.path.exists():
-            data = self.path.read_bytes()
-            cut = data.rfind(b"\n") + 1
-            if cut < len(data):  # a partial last line: the write a crash interrupted
-                with self.path.open("r+b") as fh:
-                    fh.truncate(cut)
-                    os.fsync(fh.fileno())
-            for n, line in enumerate(data[:cut].decode(errors="replace").splitlines(), 1):
-                try:
-                    rec = json.loads(line)
-                    check_record(rec)
-                except ValueError as exc:
-                    raise ConfigError(f"{self.path}: line {n} is not a result record: {exc}") \
-                        from None
+            try:
+                records = read_json_lines(self.path, check_record, "a result record")
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
+            for rec in records:
                 self._keep(rec)
         self._log = AppendLog(self.path)
 

@@ -73,6 +73,27 @@ class AppendLog:
             self._fd = -1
 
 
+def read_json_lines(path: Path, check, what: str) -> list[dict[str, Any]]:
+    """The records of an AppendLog of JSON lines at `path`: a last line cut short by a kill
+    is dropped from the file (the write it interrupted), every other line must parse and
+    pass check(record) (ValueError), else ValueError naming the line as not `what`."""
+    data = path.read_bytes()
+    cut = data.rfind(b"\n") + 1
+    if cut < len(data):
+        with path.open("r+b") as fh:
+            fh.truncate(cut)
+            os.fsync(fh.fileno())
+    records = []
+    for n, line in enumerate(data[:cut].decode(errors="replace").splitlines(), 1):
+        try:
+            rec = json.loads(line)
+            check(rec)
+        except ValueError as exc:
+            raise ValueError(f"{path}: line {n} is not {what}: {exc}") from None
+        records.append(rec)
+    return records
+
+
 def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write a whole file via a temporary sibling and a rename (never half-written)."""
     path = Path(path)
