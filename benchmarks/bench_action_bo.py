@@ -12,7 +12,12 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    and the tree's nodes.
 3. Equal planning time: bopomdp-continuous at 100, 130 and 160 iterations against
    bopomdp at 300, each pose planned by each in turn, at n = 50, 200 and 400 (the
-   experiment's iteration count for the equal-time comparison comes from here).
+   experiment's iteration count for the equal-time comparison comes from here); then the
+   same at depth 4 (160, 180, 200 against bopomdp depth 4 at 300), and for widening at
+   the root alone with k = 1 (depth 3: 50, 60; depth 4: 110, 130).
+4. The cost side: the share of the continuous tree's search time spent in the BO
+   proposal (the turn GP's fit, the acquisition grid and its bounds check, the proposed
+   spline), at the equal-time iteration counts and at 300.
 """
 
 from __future__ import annotations
@@ -98,24 +103,63 @@ def widening() -> None:
 def equal_time() -> None:
     from planner.planners import PlannerConfig, make_planner
 
-    print("3. bopomdp-continuous at 100 / 130 / 160 iterations, median time as a multiple "
-          "of bopomdp's at 300")
-    for n in (50, 200, 400):
-        gp, actions, poses = mission_belief(n, np.random.default_rng(n))
-        poses = _poses(actions, poses)
-        planners = [make_planner("bopomdp", PlannerConfig(iterations=300),
-                                 np.random.default_rng(1), actions)] + [
-            make_planner("bopomdp-continuous", PlannerConfig(iterations=it),
-                         np.random.default_rng(1), actions) for it in (100, 130, 160)]
-        for p in planners:
-            p.decide(gp, poses[0])  # warm-up
-        t = np.median([[p.decide(gp, q).planning_time_s for p in planners] for q in poses],
-                      axis=0)
-        print(f"   n = {n}: bopomdp {t[0] * 1e3:.0f} ms; continuous "
-              + " / ".join(f"{x:.2f}x" for x in t[1:] / t[0]))
+    rows = ((3, {}, (100, 130, 160)), (4, {}, (160, 180, 200)),
+            (3, {"widen_k": 1.0, "widen_depth": 1}, (50, 60)),
+            (4, {"widen_k": 1.0, "widen_depth": 1}, (110, 130)))
+    for depth, widening, counts in rows:
+        label = "default widening" if not widening else "widening at the root alone, k = 1"
+        print(f"3. depth {depth}, {label}: bopomdp-continuous at "
+              f"{' / '.join(map(str, counts))} iterations, median time as a multiple of "
+              f"bopomdp's at 300")
+        for n in (50, 200, 400):
+            gp, actions, poses = mission_belief(n, np.random.default_rng(n))
+            poses = _poses(actions, poses)
+            planners = [make_planner("bopomdp", PlannerConfig(depth=depth, iterations=300),
+                                     np.random.default_rng(1), actions)]
+            for it in counts:
+                p = make_planner("bopomdp-continuous", PlannerConfig(depth=depth, iterations=it),
+                                 np.random.default_rng(1), actions)
+                p.action_bo = ActionBO(**widening)
+                planners.append(p)
+            for p in planners:
+                p.decide(gp, poses[0])  # warm-up
+            t = np.median([[p.decide(gp, q).planning_time_s for p in planners] for q in poses],
+                          axis=0)
+            print(f"   n = {n}: bopomdp {t[0] * 1e3:.0f} ms; continuous "
+                  + " / ".join(f"{x:.2f}x" for x in t[1:] / t[0]))
+
+
+def proposal_share() -> None:
+    print("4. the BO proposal's share of bopomdp-continuous's search time")
+    spent: list[float] = []
+
+    class Timed(BOMCTS):
+        def propose(self, v, actions):
+            t0 = time.perf_counter()
+            try:
+                return super().propose(v, actions)
+            finally:
+                spent.append(time.perf_counter() - t0)
+
+    for depth, it in ((3, 130), (3, 300), (4, 180)):
+        for n in (50, 200, 400):
+            gp, actions, poses = mission_belief(n, np.random.default_rng(n))
+            poses = _poses(actions, poses)
+            actions.offered_turns(poses[0], np.linspace(*actions.turn_bounds,
+                                                        ActionBO().grid))  # warm-up
+            spent.clear()
+            total = 0.0
+            for pose in poses:
+                t0 = time.perf_counter()
+                Timed(depth, it).search(Lookahead(gp, 5.0), pose, actions,
+                                        np.random.default_rng(1))
+                total += time.perf_counter() - t0
+            print(f"   depth {depth}, {it} iterations, n = {n}: {len(spent) / len(poses):4.1f} "
+                  f"proposals a search, {100 * sum(spent) / total:4.1f} % of its time")
 
 
 if __name__ == "__main__":
     acquisition()
     widening()
     equal_time()
+    proposal_share()

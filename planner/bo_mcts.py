@@ -42,6 +42,7 @@ class ActionBO:
     grid: acquisition grid points over the turn bounds (the bounds rule is checked on
         them at once: ActionSet.offered_turns). tries: grid points whose exact spline is
         refused (float rounding at a wall) before the node stops widening.
+    widen_depth: only nodes at a depth below this widen (1: the root alone), None: all.
     """
 
     lengthscale: float = 0.3
@@ -51,6 +52,7 @@ class ActionBO:
     widen_alpha: float = 0.5
     grid: int = 61
     tries: int = 3
+    widen_depth: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("lengthscale", "noise", "widen_k"):
@@ -63,6 +65,8 @@ class ActionBO:
             raise ValueError(f"widen_alpha must be in (0, 1), got {self.widen_alpha}")
         if self.grid < 3 or self.tries < 1:
             raise ValueError("the acquisition needs a grid of >= 3 points and >= 1 try")
+        if self.widen_depth is not None and self.widen_depth < 1:
+            raise ValueError(f"widen_depth must be >= 1 or None, got {self.widen_depth}")
 
 
 class TurnGP:
@@ -142,6 +146,8 @@ class BOMCTS(MCTS):
         if seed is not None:
             return seed
         c = self.settings
+        if c.widen_depth is not None and v.depth >= c.widen_depth:
+            return None
         if id(v) in self._closed or len(v.children) >= max(
                 len(self._actions_at(v.key, v.pose, actions)),
                 math.floor(c.widen_k * v.N ** c.widen_alpha)):

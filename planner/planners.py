@@ -20,7 +20,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from planner.actions import Action, ActionSet, Pose
-from planner.bo_mcts import BOMCTS
+from planner.bo_mcts import BOMCTS, ActionBO
 from planner.gp import GaussianProcess
 from planner.local import local_belief
 from planner.lookahead import FANTASIES, Lookahead
@@ -165,11 +165,13 @@ class TreePlanner(_Base):
         c = self.config
         look = Lookahead(self._root(belief, pose, actions, c.depth), c.kappa, self.kind,
                          c.sigma, c.fantasy, c.units)
-        tree = self.tree_search(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
-        result = tree.search(look, pose, actions, self.rng)
+        result = self._tree(c).search(look, pose, actions, self.rng)
         children = list(result.children)
         index = next(i for i, ch in enumerate(children) if ch.action is result.action)
         return [ch.action for ch in children], [ch.R for ch in children], index
+
+    def _tree(self, c: PlannerConfig) -> MCTS:
+        return self.tree_search(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose)
 
 
 class SBOPlanner(TreePlanner):
@@ -184,6 +186,11 @@ class ContinuousTreePlanner(TreePlanner):
 
     name = "bopomdp-continuous"
     tree_search = BOMCTS
+    action_bo: ActionBO | None = None  # the proposal's settings; None: ActionBO's defaults
+
+    def _tree(self, c: PlannerConfig) -> MCTS:
+        return self.tree_search(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose,
+                                settings=self.action_bo)
 
 
 class ContinuousSBOPlanner(ContinuousTreePlanner):

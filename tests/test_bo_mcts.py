@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_actions import AREA, _pose_near_wall, numeric_arc_length
 
-from planner.actions import TURN_BACK_SWING, ActionSet, Pose
+from planner.actions import CONTINUOUS, TURN_BACK_SWING, ActionSet, Pose
 from planner.bo_mcts import BOMCTS, ActionBO, TurnGP, maximise_ucb
 from planner.gp import GaussianProcess
 from planner.kernels import RBF
@@ -77,6 +77,37 @@ def test_widening_adds_turns_between_the_five_and_never_repeats_one():
     assert set(ACTIONS.turns) <= set(turns)  # seeded with the discrete set
     assert len(set(np.round(turns, 9))) == len(turns)
     assert all(LO <= t <= HI for t in turns)
+
+
+def test_widening_at_the_root_alone_leaves_deeper_nodes_to_the_offered_actions():
+    # widen_depth = 1 with widening forced early (k = 3: from N = 3): the root widens past
+    # the five, every deeper node keeps to the discrete actions its pose offers.
+    gp = belief()
+    pose = Pose(0.0, 0.0, 0.3)
+    result = BOMCTS(3, 300, settings=ActionBO(widen_k=3.0, widen_depth=1)).search(
+        Lookahead(gp, 5.0), pose, ACTIONS, np.random.default_rng(0))
+    assert len(result.children) > len(ACTIONS.actions(pose))
+    deeper = [n for c in result.children for n in _walk(c)]
+    assert any(n.children for n in deeper)
+    for node in deeper:
+        offered = {a.turn for a in ACTIONS.actions(node.pose)}
+        assert {c.action.turn for c in node.children} <= offered
+    # Without the limit the same search widens below the root too.
+    result = BOMCTS(3, 300, settings=ActionBO(widen_k=3.0)).search(
+        Lookahead(gp, 5.0), pose, ACTIONS, np.random.default_rng(0))
+    deeper = [n for c in result.children for n in _walk(c)]
+    assert any(c.action.index == CONTINUOUS for n in deeper for c in n.children)
+    with pytest.raises(ValueError, match="widen_depth"):
+        ActionBO(widen_depth=0)
+
+
+def test_the_planner_passes_its_proposal_settings_to_the_tree():
+    gp = belief()
+    planner = make_planner("bopomdp-continuous", PlannerConfig(depth=2, iterations=60),
+                           np.random.default_rng(0), ACTIONS)
+    planner.action_bo = ActionBO(widen_k=3.0, widen_depth=1)
+    decision = planner.decide(gp, Pose(0.0, 0.0, 0.3))
+    assert len(decision.candidates) > len(ACTIONS.actions(Pose(0.0, 0.0, 0.3)))
 
 
 def _toy_node(turns, means, visits):
