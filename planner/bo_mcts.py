@@ -43,6 +43,9 @@ class ActionBO:
         them at once: ActionSet.offered_turns). tries: grid points whose exact spline is
         refused (float rounding at a wall) before the node stops widening.
     widen_depth: only nodes at a depth below this widen (1: the root alone), None: all.
+        Every node by default: the root alone with k = 1 (which widens it from N = 36)
+        was no better at equal planning time in 15-trial runs at depth 3 and worse at
+        depth 4 (README, "Continuous actions").
     """
 
     lengthscale: float = 0.3
