@@ -17,7 +17,8 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    the root alone with k = 1 (depth 3: 50, 60; depth 4: 110, 130).
 4. The cost side: the share of the continuous tree's search time spent in the BO
    proposal (the turn GP's fit, the acquisition grid and its bounds check, the proposed
-   spline), at the equal-time iteration counts and at 300.
+   spline), at the equal-time iteration counts and at 300; and the discrete tree's time
+   at 130 iterations as a multiple of its time at 300 (each pose by each in turn).
 """
 
 from __future__ import annotations
@@ -156,6 +157,16 @@ def proposal_share() -> None:
                 total += time.perf_counter() - t0
             print(f"   depth {depth}, {it} iterations, n = {n}: {len(spent) / len(poses):4.1f} "
                   f"proposals a search, {100 * sum(spent) / total:4.1f} % of its time")
+    for n in (50, 200, 400):
+        gp, actions, poses = mission_belief(n, np.random.default_rng(n))
+        times = [[], []]
+        for pose in _poses(actions, poses):
+            for i, it in enumerate((300, 130)):
+                t0 = time.perf_counter()
+                MCTS(3, it).search(Lookahead(gp, 5.0), pose, actions, np.random.default_rng(1))
+                times[i].append(time.perf_counter() - t0)
+        print(f"   discrete tree at depth 3, n = {n}: 130 iterations take "
+              f"{np.median(times[1]) / np.median(times[0]):.2f}x the time of 300")
 
 
 if __name__ == "__main__":
