@@ -24,10 +24,23 @@ GUARD_S = 300.0  # against a hang only: the machine's two cores are shared
 PROGRESS = re.compile(r"(step +\d+/\d+: |experiment: \d+/\d+ runs)")
 
 
+def _as_under_a_terminal() -> None:
+    """In the child before exec: SIGINT at its default and unblocked, as a shell gives a
+    foreground command. A runner started in the background (`cmd &` in a script, nohup)
+    ignores SIGINT, and a command that starts with SIGINT ignored rightly keeps ignoring
+    it, so without this the Ctrl-C these tests send would never arrive."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+
+
+def _popen(argv: list[str], cwd) -> subprocess.Popen:
+    return subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True,  # its own group, as under a
+                            preexec_fn=_as_under_a_terminal)    # terminal
+
+
 def _start(args: list[str], cwd) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "flight.cli", *args], cwd=cwd,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)  # its own group, as under a terminal
+    return _popen([sys.executable, "-m", "flight.cli", *args], cwd)
 
 
 def _after_children(proc: subprocess.Popen, count: int) -> set[int]:
@@ -139,10 +152,8 @@ def test_one_ctrl_c_while_any_process_starts_ends_the_command(tmp_path, command,
     if command[0] == "fly":
         command = [*command, "--config", small_mission(tmp_path)]
     for start in range(1, starts + 1):
-        proc = subprocess.Popen([sys.executable, "-c", CTRL_C_AT_START, str(start), when,
-                                 *command, "--out", f"run{start}"], cwd=tmp_path,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True)
+        proc = _popen([sys.executable, "-c", CTRL_C_AT_START, str(start), when,
+                       *command, "--out", f"run{start}"], tmp_path)
         out, _ = proc.communicate(timeout=GUARD_S)
         children = descendants(proc.pid)  # none should be left: the group's are checked
         assert proc.returncode == EXIT_INTERRUPTED, f"start {start} {when}: {out}"
