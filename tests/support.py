@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -148,3 +151,37 @@ def alive(pid: int) -> bool:
             return fh.read().rpartition(")")[2].split()[0] != "Z"
     except OSError:
         return False
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def csv_rows(path: Path) -> int:
+    """The data rows of a CSV log (its lines but the header; 0 while it does not exist)."""
+    try:
+        with path.open() as fh:
+            return sum(1 for _ in fh) - 1
+    except FileNotFoundError:
+        return 0
+
+
+def sigkill_when_logged(argv: list[str], log: Path, rows: int,
+                        guard_s: float | None = None) -> None:
+    """Run `bopomdp ARGV` in a child and SIGKILL it once `log` holds `rows` data rows (the
+    event: the logged row; guard_s, if given, fails a child that never gets there, against
+    a hang only). Fails unless the child died of the SIGKILL, not of finishing first."""
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *argv], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = None if guard_s is None else time.monotonic() + guard_s
+    try:
+        while csv_rows(log) < rows:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert deadline is None or time.monotonic() < deadline, f"{log} never got {rows} rows"
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL  # killed, not finished

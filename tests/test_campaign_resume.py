@@ -7,19 +7,14 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 from flight.cli import main
 from flight.experiments.campaign import case_folder
 from flight.experiments.campaign_record import OUTCOMES_FILE
+from tests.support import csv_rows, sigkill_when_logged
 from twin.faults import parse_fault
 
-ROOT = Path(__file__).resolve().parents[1]
 SPIKES = "range-spikes:start=2,duration=3,strength=0.5"
 # Three short twin missions, one at a time (so the order of the runs is known): the
 # fault-free one, the spikes, a gust.
@@ -30,14 +25,6 @@ TABLES = ("faults.csv", "faults.md")
 GUARD_S = 600.0  # against a hang only: the machine's two cores are shared
 
 
-def _rows(path: Path) -> int:
-    try:
-        with path.open() as fh:
-            return sum(1 for _ in fh) - 1
-    except FileNotFoundError:
-        return 0
-
-
 def _outcomes(out: Path) -> list[str]:
     return (out / OUTCOMES_FILE).read_text().splitlines()
 
@@ -46,21 +33,7 @@ def _kill_mid_second_run(out: Path) -> None:
     """Run the campaign in a child and SIGKILL it once the first run's outcome is logged
     and the second run has logged a step (its start row and one step: steps.csv's rows)."""
     second = out / case_folder(parse_fault(SPIKES), 0) / "steps.csv"
-    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *CAMPAIGN, "--out", str(out)],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + GUARD_S
-    try:
-        while _rows(second) < 2:
-            assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline, "the campaign did not get to its second run"
-            time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    sigkill_when_logged([*CAMPAIGN, "--out", str(out)], second, 2, guard_s=GUARD_S)
 
 
 def test_a_killed_campaign_resumes_to_the_unkilled_files(tmp_path, capsys):
@@ -71,7 +44,7 @@ def test_a_killed_campaign_resumes_to_the_unkilled_files(tmp_path, capsys):
     assert not any((out / name).exists() for name in TABLES)
     assert len(_outcomes(out)) == 1  # the fault-free run's; the spikes' was cut short
     cut = out / case_folder(parse_fault(SPIKES), 0)
-    assert 1 < _rows(cut / "steps.csv") < 4  # its logs stop mid-flight
+    assert 1 < csv_rows(cut / "steps.csv") < 4  # its logs stop mid-flight
 
     assert main(["faults", "--resume", str(out), "--workers", "1", "--quiet"]) == 0
     capsys.readouterr()

@@ -7,12 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,9 +15,8 @@ import pytest
 from flight.cli import main
 from flight.mission.resume import ResumeError, load_resume
 from flight.output.run_folder import LOCK_FILE
-from tests.support import sitl_process, stop_flights_after
+from tests.support import sigkill_when_logged, sitl_process, stop_flights_after
 
-ROOT = Path(__file__).resolve().parents[1]
 # steps.csv's and summary.json's wall-clock columns and keys: they time this machine, not
 # the flight, so no two runs share them.
 WALL_COLUMNS = ("planning_time_s", "fit_time_s")
@@ -36,14 +30,6 @@ KINEMATIC = ["fly", "--link", "kinematic", "--rerun", "off", "--quiet", "--seed"
 # defence rejects them, so the counts have something to count.
 TWIN = ["fly", "--link", "twin", "--rerun", "off", "--quiet", "--seed", "4", "--steps", "8",
         "--fault", "range-dropout"]
-
-
-def _rows(path: Path) -> int:
-    try:
-        with path.open() as fh:
-            return sum(1 for _ in fh) - 1
-    except FileNotFoundError:
-        return 0
 
 
 def _files(folder: Path) -> dict[str, bytes]:
@@ -74,19 +60,8 @@ def assert_same_flight(resumed: Path, uninterrupted: Path) -> None:
 def _kill_after(argv: list[str], out: Path, finished: int) -> int:
     """Run `bopomdp fly` in a child, SIGKILL it once steps.csv holds `finished` steps (the
     event: the logged row), and return the steps the killed folder holds."""
-    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *argv, "--out", str(out)],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        while _rows(out / "steps.csv") < finished + 1:  # a start row, then one per step
-            assert proc.poll() is None, proc.stderr.read().decode()
-            time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == -signal.SIGKILL  # killed, not finished
+    # a start row, then one per step
+    sigkill_when_logged([*argv, "--out", str(out)], out / "steps.csv", finished + 1)
     assert not (out / "summary.json").exists()
     return load_resume(out).step
 
