@@ -104,21 +104,17 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
     cases = tuple(parse_fault(c) for c in spec.cases)
     seeds = list(range(spec.seeds))
     t0 = time.perf_counter()
-    try:
-        outcomes = run_campaign(cases, seeds, spec.steps, spec.iterations, spec.depth,
-                                spec.clearance, out, args.workers, progress=not args.quiet,
-                                log=log)
-    except KeyboardInterrupt:
-        print(f"faults: interrupted; every finished run is saved in {out} (continue with: "
-              f"bopomdp faults --resume {out})", file=sys.stderr)
-        raise
-    except OSError as exc:
-        if not disk_full(exc):
+    try:  # a full disk under a run's logs, the outcome log or the tables
+        try:
+            outcomes = run_campaign(cases, seeds, spec.steps, spec.iterations, spec.depth,
+                                    spec.clearance, out, args.workers,
+                                    progress=not args.quiet, log=log)
+        except KeyboardInterrupt:
+            print(f"faults: interrupted; every finished run is saved in {out} (continue "
+                  f"with: bopomdp faults --resume {out})", file=sys.stderr)
             raise
-        return _disk_full(exc, out)
-    finally:
-        log.close()
-    try:
+        finally:
+            log.close()
         return _write_tables(args, argv, cases, outcomes, seeds, out, time.perf_counter() - t0)
     except OSError as exc:
         if not disk_full(exc):
