@@ -72,6 +72,20 @@ def _csv_line(rows: list[list]) -> str:
     return buf.getvalue()
 
 
+def _existing_header(path: Path) -> tuple[str, ...] | None:
+    """The header row of an existing, non-empty log at `path` (None for a new one)."""
+    if not (path.exists() and path.stat().st_size > 0):
+        return None
+    with path.open(newline="") as fh:
+        return tuple(next(csv.reader(fh), ()))
+
+
+def _mismatch(path: Path, header: tuple[str, ...], whose: str,
+              columns: tuple[str, ...]) -> LogMismatch:
+    return LogMismatch(f"{path}: its columns {','.join(header)[:60]!r} are not "
+                       f"{whose} {','.join(columns)!r}")
+
+
 class ObservationLog:
     """observations.csv: the rows of each action's readings, appended in one durable write
     per action (columns OBSERVATION_COLUMNS, or SCREENED_COLUMNS when `screened`)."""
@@ -79,12 +93,9 @@ class ObservationLog:
     def __init__(self, path: str | Path, screened: bool = False) -> None:
         path = Path(path)
         self.columns = SCREENED_COLUMNS if screened else OBSERVATION_COLUMNS
-        if path.exists() and path.stat().st_size > 0:
-            with path.open(newline="") as fh:
-                header = tuple(next(csv.reader(fh), ()))
-            if header != self.columns:
-                raise LogMismatch(f"{path}: its columns {','.join(header)[:60]!r} are not "
-                                  f"this mission's {','.join(self.columns)!r}")
+        header = _existing_header(path)
+        if header is not None and header != self.columns:
+            raise _mismatch(path, header, "this mission's", self.columns)
         self._log = AppendLog(path, _csv_line([list(self.columns)]))
         self.path = self._log.path
 
@@ -111,14 +122,10 @@ class StepLog:
 
     def __init__(self, path: str | Path) -> None:
         path = Path(path)
-        self.columns = STEP_COLUMNS
-        if path.exists() and path.stat().st_size > 0:
-            with path.open(newline="") as fh:
-                header = tuple(next(csv.reader(fh), ()))
-            if header not in (STEP_COLUMNS, STEP_COLUMNS_V1):
-                raise LogMismatch(f"{path}: its columns {','.join(header)[:60]!r} are not "
-                                  f"a steps log's {','.join(STEP_COLUMNS)!r}")
-            self.columns = header
+        header = _existing_header(path)
+        if header is not None and header not in (STEP_COLUMNS, STEP_COLUMNS_V1):
+            raise _mismatch(path, header, "a steps log's", STEP_COLUMNS)
+        self.columns = header or STEP_COLUMNS
         self._log = AppendLog(path, ",".join(STEP_COLUMNS) + "\r\n")
         self.path = self._log.path
 
