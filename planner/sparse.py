@@ -78,15 +78,10 @@ def inducing_grid(bounds: tuple[float, float, float, float], lengthscale: float,
     """A regular grid over the whole of bounds (x0, x1, y0, y1), metres, at `spacing`
     length scales (or 5 % steps wider, to stay within max_inducing points), edges included:
     (M, 2). The map itself uses only the points near its readings (SparseGP)."""
-    x0, x1, y0, y1 = bounds
     h = spacing * lengthscale
-    while True:
-        nx, ny = math.ceil((x1 - x0) / h) + 1, math.ceil((y1 - y0) / h) + 1
-        if nx * ny <= max_inducing:
-            break
+    while math.prod((lattice := Lattice.at(bounds, h)).shape) > max_inducing:
         h *= 1.05
-    gx, gy = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny))
-    return np.column_stack([gx.ravel(), gy.ravel()])
+    return lattice.points(np.ones(lattice.shape, dtype=bool))
 
 
 class SparseGP(StoredReadings):
