@@ -114,8 +114,8 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help=f"the belief's kernel, noise and mean: fixed (the paper) or learned "
                         f"online by MAP (default {d['hyper']})")
     p.add_argument("--mean-model", choices=MEAN_MODELS, default=None,
-                   help=f"a learned belief's prior mean (default {M.mean_model}: a constant "
-                        f"with a prior at --config's prior_mean; planner/hyper.py)")
+                   help=f"a learned belief's prior mean (default {M.mean_model}: the "
+                        f"generalised-least-squares constant; planner/hyper.py)")
     p.add_argument("--reward-units", choices=REWARD_UNITS, default=None,
                    help=f"the reward's units: kernel (slopes and sigma in the belief "
                         f"kernel's units, the paper's sum under its fixed kernel) or paper "

@@ -147,7 +147,7 @@ class MissionConfig:
     noise_var: float | None = setting(None, optional(number(0, strict=True)))
     prior_mean: float = setting(0.0, number())
     hyper: str = setting("learned", one_of(HYPER_MODES))
-    mean_model: str = setting("bayes", one_of(MEAN_MODELS))
+    mean_model: str = setting("gls", one_of(MEAN_MODELS))
     refit_every: int = setting(5, integer(1))
     variance_bounds: tuple[float, float] = setting((0.01, 100.0), BOUNDS)
     lengthscale_bounds: tuple[float, float] = setting((0.2, 10.0), BOUNDS)
