@@ -18,7 +18,8 @@ from collections.abc import Sequence
 from importlib import metadata
 from typing import NoReturn
 
-from flight.interrupt import EXIT_INTERRUPTED, INTERRUPTED, quiet_interrupt
+from flight.exits import EXIT_INTERRUPTED, EXIT_USAGE
+from flight.interrupt import INTERRUPTED, quiet_interrupt
 
 with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their traceback
     from flight.config import ConfigError
@@ -45,7 +46,6 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
     from twin.sitl.link_faults import RANGE_FAULTS
 
 PROG = "bopomdp"
-EXIT_USAGE = 2
 COMMANDS = ("fly", "experiment", "sitl", "faults", "view")
 TERRAINS = ", ".join(GENERATORS)
 LIMITS_HELP = (f"Limits (flight.limits; past one, a one-line refusal before anything is "

@@ -13,7 +13,8 @@ import contextlib
 import sys
 from collections.abc import Iterator
 
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for a Ctrl-C
+from flight.exits import EXIT_INTERRUPTED
+
 INTERRUPTED = "bopomdp: interrupted"
 
 

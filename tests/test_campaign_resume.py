@@ -94,9 +94,9 @@ def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
     """A file-size cap (a full disk) in a child `bopomdp faults`: first under a run's own
     logs (its observations.csv, ~2.9 kB for 1 step of the 20 Hz rangefinder, past a 600 B
     cap), then under the outcome log (3.6 kB: each run's logs, at most ~2.9 kB a file, fit,
-    not 24 outcome lines of ~190 B, 4.5 kB). Each stops the campaign with EXIT_DISK_FULL and
+    not 24 outcome lines of ~190 B, 4.5 kB). Each stops the campaign with EXIT_SAFE_STOP and
     one line; resumed with room, the unkilled files."""
-    from flight.experiments.run import EXIT_DISK_FULL
+    from flight.exits import EXIT_SAFE_STOP
     from tests.support import limited_bopomdp
 
     campaign = [*CAMPAIGN[:CAMPAIGN.index("--steps") + 1], "1",
@@ -108,7 +108,7 @@ def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
                        (3600, "writing runs.jsonl: File too large (EFBIG)")):
         out = tmp_path / f"capped{cap}"
         done = limited_bopomdp([*campaign, "--out", str(out)], file_size=cap)
-        assert done.returncode == EXIT_DISK_FULL, done.stderr
+        assert done.returncode == EXIT_SAFE_STOP, done.stderr
         lines = [line for line in done.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and lines[0].startswith("bopomdp: error: a full disk"), lines
         assert words in lines[0] and f"--resume {out}" in lines[0], lines[0]

@@ -15,7 +15,7 @@ import time
 
 import trimesh
 
-from flight.commands.fly import EXIT_FAILSAFE, EXIT_RECORDING_LOST
+from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.mission.logs import SCREENED_COLUMNS
 from flight.output.recorder import viewer_executable
 from tests.support import free_tcp_port, limited_bopomdp, sitl_process, small_mission
@@ -50,7 +50,7 @@ def test_a_full_disk_while_recording_costs_only_the_recording(tmp_path):
     # than the recording of three steps (800 kB uncapped).
     cap = 200_000
     done = _fly(tmp_path, "run", file_size=cap)
-    assert done.returncode == EXIT_RECORDING_LOST, done.stderr
+    assert done.returncode == EXIT_PARTIAL, done.stderr
     line = _one_line(done.stderr)
     assert "writing flight.rrd: File too large (EFBIG)" in line  # the OS's error, named
     assert "summary.json" in line and "kept" in line  # what the folder holds
@@ -62,7 +62,7 @@ def test_a_full_disk_while_recording_costs_only_the_recording(tmp_path):
 def test_a_viewer_that_is_not_there_costs_only_the_recording(tmp_path):
     port = free_tcp_port()  # nothing listens on it
     done = _fly(tmp_path, "run", "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy")
-    assert done.returncode == EXIT_RECORDING_LOST, done.stderr
+    assert done.returncode == EXIT_PARTIAL, done.stderr
     line = _one_line(done.stderr)  # no traceback of the recorder's child, no rerun log
     assert f"127.0.0.1:{port}" in line and "Connection refused (ECONNREFUSED)" in line
     _results_are_whole(tmp_path / "run", 3)
@@ -94,7 +94,7 @@ def test_a_viewer_that_dies_mid_flight_costs_only_the_recording(tmp_path):
         os.killpg(viewer.pid, signal.SIGKILL)
         viewer.communicate()
     _, err = fly.communicate(timeout=600)
-    assert fly.returncode == EXIT_RECORDING_LOST, err
+    assert fly.returncode == EXIT_PARTIAL, err
     line = _one_line(err)
     assert f"127.0.0.1:{port}" in line and "kept" in line
     assert "cannot start" not in line  # it had started: the viewer died under it
@@ -120,7 +120,7 @@ def test_a_full_observation_log_is_a_failsafe_that_keeps_every_row(tmp_path):
     assert full.returncode == 0, full.stderr
     # 1.6 kB: the header and two steps' readings (about 700 B a step), not the third.
     done = _fly(tmp_path, "capped", "--rerun", "off", steps=5, file_size=1600)
-    assert done.returncode == EXIT_FAILSAFE, done.stderr
+    assert done.returncode == EXIT_SAFE_STOP, done.stderr
     line = _one_line(done.stderr)
     assert "failsafe disk_full" in line and "File too large (EFBIG)" in line
     assert "landed" in line and "--resume" in line
@@ -142,7 +142,7 @@ def test_a_full_log_on_mavlink_holds_then_lands_the_vehicle(tmp_path):
                                 "--config", small_mission(tmp_path, start=[0.0, 0.0, 0.0]),
                                 "--rerun", "off", "--quiet", "--link-timeout", "5", "--out",
                                 str(tmp_path / "run")], file_size=1600)
-    assert done.returncode == EXIT_FAILSAFE, done.stderr
+    assert done.returncode == EXIT_SAFE_STOP, done.stderr
     line = _one_line(done.stderr)
     assert "failsafe disk_full" in line and "landed" in line
     capped = _rows(tmp_path / "run" / "observations.csv")
@@ -168,7 +168,7 @@ def test_a_full_step_log_is_a_failsafe_that_keeps_every_row(tmp_path):
     assert full.returncode == 0, full.stderr
     # 1.6 kB: the header, the start row and two steps' rows (~1.3 kB), not a third.
     done = limited_bopomdp([*fly, "--out", str(tmp_path / "capped")], file_size=1600)
-    assert done.returncode == EXIT_FAILSAFE, done.stderr
+    assert done.returncode == EXIT_SAFE_STOP, done.stderr
     line = _one_line(done.stderr)
     assert "failsafe disk_full" in line and "writing steps.csv: File too large (EFBIG)" in line
     assert "landed" in line and "--resume" in line
@@ -202,10 +202,10 @@ def _records(path) -> list[dict]:
 
 
 def test_a_full_disk_stops_an_experiment_safely_and_it_resumes(tmp_path):
-    """A results log the disk refuses: the experiment stops (exit EXIT_DISK_FULL), the log
+    """A results log the disk refuses: the experiment stops (exit EXIT_SAFE_STOP), the log
     holds whole records of the runs finished before, one line says how to resume; resumed
     with room, the files are the uninterrupted run's. One worker: records in job order."""
-    from flight.experiments.run import EXIT_DISK_FULL
+    from flight.exits import EXIT_SAFE_STOP
 
     full = limited_bopomdp([*EXPERIMENT, "--out", str(tmp_path / "full")])
     assert full.returncode == 0, full.stderr
@@ -217,7 +217,7 @@ def test_a_full_disk_stops_an_experiment_safely_and_it_resumes(tmp_path):
                                (10_000, "summary.json", False)):
         out = tmp_path / f"capped{cap}"
         done = limited_bopomdp([*EXPERIMENT, "--out", str(out)], file_size=cap)
-        assert done.returncode == EXIT_DISK_FULL, done.stderr
+        assert done.returncode == EXIT_SAFE_STOP, done.stderr
         line = _one_line(done.stderr)
         assert f"writing {name}" in line and "File too large (EFBIG)" in line, line
         assert f"--resume {out}" in line and "Traceback" not in done.stderr

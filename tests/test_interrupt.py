@@ -17,7 +17,8 @@ import time
 
 import pytest
 
-from flight.interrupt import EXIT_INTERRUPTED, INTERRUPTED
+from flight.exits import EXIT_INTERRUPTED
+from flight.interrupt import INTERRUPTED
 from tests.support import alive, descendants, small_mission
 
 GUARD_S = 300.0  # against a hang only: the machine's two cores are shared

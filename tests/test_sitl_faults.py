@@ -22,7 +22,7 @@ import pytest
 os.environ["MAVLINK20"] = "1"
 
 from flight.cli import main  # noqa: E402
-from flight.commands.fly import EXIT_FAILSAFE  # noqa: E402
+from flight.exits import EXIT_SAFE_STOP  # noqa: E402
 from flight.links.failsafe import FailsafeConfig, GeofenceBreach  # noqa: E402
 from flight.links.mavlink.link import MavlinkConfig, MavlinkLink  # noqa: E402
 from flight.links.mavlink.setpoints import GoTo  # noqa: E402
@@ -77,7 +77,7 @@ def test_heartbeat_stops_mission_holds_then_lands_within_deadline(tmp_path, caps
     with _sitl(tmp_path, "--stop-heartbeat-after", "3") as (link, stats_path):
         rc, summary = _fly(tmp_path, link, 40)  # 40 actions take ~15 s: cut short at ~3 s
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == EXIT_FAILSAFE
+    assert rc == EXIT_SAFE_STOP
     assert len(err) == 1 and "link_lost" in err[0] and "held, then landed" in err[0]
     assert summary["status"] == "link_lost" and 0 < summary["steps_flown"] < 40
     s = json.loads(stats_path.read_text())
@@ -205,7 +205,7 @@ def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys)
     with _sitl(tmp_path, "--range-fault", "low@10") as (link, stats_path):
         rc, summary = _fly(tmp_path, link, 40)  # 40 actions take ~15 s: cut short at ~2 s
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == EXIT_FAILSAFE
+    assert rc == EXIT_SAFE_STOP
     assert len(err) == 1 and "failsafe low_altitude" in err[0]
     assert summary["status"] == "low_altitude" and 0 < summary["steps_flown"] < 40
     assert "under the minimum" in summary["stop_reason"]

@@ -14,6 +14,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from flight.config import ConfigError, load_toml
+from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.experiments.behaviour import FIGURE, run_behaviour
 from flight.experiments.config import (
     BEHAVIOUR_DEFAULTS,
@@ -26,7 +27,7 @@ from flight.experiments.config import (
 from flight.experiments.executors import RunOptions
 from flight.experiments.outputs import display_name, format_interval
 from flight.experiments.plan import RunPlan, read_plan
-from flight.experiments.run import EXIT_DISK_FULL, DiskFullStop, run_plan
+from flight.experiments.run import DiskFullStop, run_plan
 from flight.mission.config import LEARNING_FLAGS, MissionConfig
 from flight.output.run_folder import open_folder
 
@@ -132,7 +133,7 @@ def plan_from_args(args: argparse.Namespace) -> tuple[RunPlan, str | None, bool]
 
 def run(args: argparse.Namespace) -> int:
     """Run `bopomdp experiment`; returns the exit status (1 if some run failed after its
-    retries: every other run finished and its files are written; EXIT_DISK_FULL when a
+    retries: every other run finished and its files are written; EXIT_SAFE_STOP when a
     full disk stopped it, every finished run saved, in one line)."""
     if args.figure == "behaviour" and args.resume is None and args.sweep is None:
         config = experiment_from_args(args)
@@ -150,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
                                   progress=not args.quiet, resume=resume)
     except DiskFullStop as exc:
         print(f"bopomdp: error: {exc}", file=sys.stderr)
-        return EXIT_DISK_FULL
+        return EXIT_SAFE_STOP
     if plan.sweep is not None:
         print(f"wrote {len(plan.cells)} cells and {folder}/sweep.md, sweep.csv, sweep.json "
               f"in {result['wall_time_s']:.1f} s")
@@ -168,5 +169,5 @@ def run(args: argparse.Namespace) -> int:
     if failures:
         print(f"experiment: {len(failures)} run(s) failed after their retries (listed in "
               f"{listed}); resume with --resume {folder} to try them again", file=sys.stderr)
-        return 1
+        return EXIT_PARTIAL
     return 0

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.config import ConfigError, integer
+from flight.exits import EXIT_SAFE_STOP
 from flight.experiments.campaign import (
     COLUMNS,
     default_cases,
@@ -31,7 +32,6 @@ from flight.experiments.campaign_record import (
     CampaignSpec,
     OutcomeLog,
 )
-from flight.experiments.run import EXIT_DISK_FULL
 from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.output.durable import disk_full, os_error_text, write_atomic
 from flight.output.run_folder import RunFolder, open_folder
@@ -123,7 +123,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
 
 
 def _disk_full(exc: OSError, out: Path) -> int:
-    """A full disk stopped the campaign: one line, EXIT_DISK_FULL (every finished run is in
+    """A full disk stopped the campaign: one line, EXIT_SAFE_STOP (every finished run is in
     its outcome log, whole up to its last line)."""
     # A run's own logs (flight.experiments.campaign.run_one) say which file, in their words.
     what = (exc.strerror if exc.filename is None
@@ -131,7 +131,7 @@ def _disk_full(exc: OSError, out: Path) -> int:
     print(f"bopomdp: error: a full disk stopped the campaign: {what}; every finished run is "
           f"saved in {out}; continue with: bopomdp faults --resume {out} once there is space",
           file=sys.stderr)
-    return EXIT_DISK_FULL
+    return EXIT_SAFE_STOP
 
 
 def _write_tables(args: argparse.Namespace, argv: list[str] | None,

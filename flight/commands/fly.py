@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from flight.config import ConfigError, known_keys, load_toml, record_differences, reject_unknown
+from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.links.protocol import DroneLink
 from flight.mission.build import build_planner, check_altitude, make_learner, mission_terrain
 from flight.mission.config import MissionConfig
@@ -56,8 +57,6 @@ from flight.output.run_folder import RunFolder, open_new_folder
 from twin.faults import FaultSpec, parse_fault
 from twin.models.terrain_gen import Terrain
 
-EXIT_FAILSAFE = 3  # a failsafe stopped the flight (link lost, too low, geofence, disk full)
-EXIT_RECORDING_LOST = 1  # the flight and its results are whole; its rerun recording is not
 SUMMARY, RECONSTRUCTION, BELIEF = "summary.json", "reconstruction.ply", "belief.png"
 FLY_FILES = (OBSERVATIONS_FILE, STEPS_FILE, RUN_INFO, SUMMARY, RECONSTRUCTION, BELIEF,
              RECORDING, RESUMED_RECORDING, "flight-resume-*.rrd")
@@ -296,8 +295,8 @@ def _measured(folder: RunFolder) -> bool:
 
 
 def run(args, flags: dict[str, Any], signing_key: bytes | None = None) -> int:
-    """Fly; returns the exit status (0; EXIT_FAILSAFE when a failsafe stopped it, a full
-    disk included; EXIT_RECORDING_LOST when only the rerun recording failed)."""
+    """Fly; returns the exit status (0; EXIT_SAFE_STOP when a failsafe stopped it, a full
+    disk included; EXIT_PARTIAL when only the rerun recording failed)."""
     # The recorder's process starts first, so that its imports (rerun, matplotlib, the GP)
     # run beside this process's own (MuJoCo, the planner) and the twin's build.
     # A spawn without a viewer is refused before any process starts (plan_flight says why).
@@ -426,11 +425,11 @@ def _exit_status(result: MissionResult, out: Path, refused: dict[str, str],
                   if result.status == "disk_full" or refused else "")
         print(f"bopomdp: error: {cause}; landed; {_kept(out, refused)}{recording}{resume}",
               file=sys.stderr)
-        return EXIT_FAILSAFE
+        return EXIT_SAFE_STOP
     if lost:
         print(f"bopomdp: error: the flight finished but its recording failed: {lost}; "
               f"{_kept(out, refused)} (the flight's results are whole)", file=sys.stderr)
-        return EXIT_RECORDING_LOST
+        return EXIT_PARTIAL
     if result.status == "time_limit":
         print(f"bopomdp: stopped: {result.reason}; landed")
     return 0

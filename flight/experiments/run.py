@@ -52,10 +52,7 @@ class DiskFullStop(RuntimeError):
     """A full disk refused the results log or the experiment's files: the run stopped
     (its workers too), every finished run is in the results log, whole up to its last
     record; `--resume` once there is space runs the rest and writes the files. Not an
-    OSError: the command says it in one line and exits EXIT_DISK_FULL, not as bad input."""
-
-
-EXIT_DISK_FULL = 3  # as a flight's full-disk failsafe: stopped safely, resume once there is room
+    OSError: the command says it in one line and exits EXIT_SAFE_STOP, not as bad input."""
 
 
 class TrialFailure(RuntimeError):
