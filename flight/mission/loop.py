@@ -261,7 +261,9 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
             samples = link.fly(action)
             screening = None
             if defence is not None:
-                screening = screen(belief, samples, defence, config.gp_noise_var, last_range)
+                # The gate's predictive variance takes the belief's noise: the learned one
+                # with hyper "learned", not the configured sensor noise it started from.
+                screening = screen(belief, samples, defence, belief.noise_var, last_range)
                 last_range = screening.last_range
                 for key, count in screening.counts().items():
                     rejected[key] += count
