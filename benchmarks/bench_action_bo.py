@@ -19,6 +19,13 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    proposal (the turn GP's fit, the acquisition grid and its bounds check, the proposed
    spline), at the equal-time iteration counts and at 300; and the discrete tree's time
    at 130 iterations as a multiple of its time at 300 (each pose by each in turn).
+5. Turns past +-60 degrees (max_turn_deg 90 and 120: seven and nine discrete actions,
+   the continuous turn over the same span), depth 4: bopomdp at 120, 150 and 300
+   iterations and bopomdp-continuous at 90, 120 and 180 on the wider set, as multiples of
+   bopomdp's time at 300 on the five, each pose planned by each in turn (the equal-time
+   counts of the wider sets' experiments come from here).
+
+Run one section alone: bench_action_bo.py 5.
 """
 
 from __future__ import annotations
@@ -27,11 +34,13 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 from bench_planner import mission_belief  # noqa: E402
 
+from planner.actions import ActionSet, turns_up_to  # noqa: E402
 from planner.bo_mcts import BOMCTS, ActionBO  # noqa: E402
 from planner.lookahead import Lookahead  # noqa: E402
 from planner.mcts import MCTS  # noqa: E402
@@ -169,8 +178,36 @@ def proposal_share() -> None:
               f"{np.median(times[1]) / np.median(times[0]):.2f}x the time of 300")
 
 
+def wider_turns() -> None:
+    from planner.planners import PlannerConfig, make_planner
+
+    discrete, continuous = (120, 150, 300), (90, 120, 180)
+    for degrees in (90, 120):
+        print(f"5. depth 4, max_turn_deg {degrees}: bopomdp at {' / '.join(map(str, discrete))}"
+              f" and bopomdp-continuous at {' / '.join(map(str, continuous))} iterations on "
+              f"the wider set, median time as a multiple of bopomdp's at 300 on the five")
+        for n in (50, 200, 400):
+            gp, five, poses = mission_belief(n, np.random.default_rng(n))
+            wide = ActionSet(turns=turns_up_to(degrees), bounds=five.bounds, margin=five.margin)
+            poses = _poses(five, poses)
+            runs = ([("bopomdp", 300, five)] + [("bopomdp", it, wide) for it in discrete]
+                    + [("bopomdp-continuous", it, wide) for it in continuous])
+            planners = [make_planner(name, PlannerConfig(depth=4, iterations=it),
+                                     np.random.default_rng(1), actions)
+                        for name, it, actions in runs]
+            for p in planners:
+                p.decide(gp, poses[0])  # warm-up
+            t = np.median([[p.decide(gp, q).planning_time_s for p in planners] for q in poses],
+                          axis=0)
+            r = t[1:] / t[0]
+            print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; on the wider set "
+                  + " / ".join(f"{x:.2f}x" for x in r[:len(discrete)]) + "; continuous "
+                  + " / ".join(f"{x:.2f}x" for x in r[len(discrete):]))
+
+
+SECTIONS = {"1": acquisition, "2": widening, "3": equal_time, "4": proposal_share,
+            "5": wider_turns}
+
 if __name__ == "__main__":
-    acquisition()
-    widening()
-    equal_time()
-    proposal_share()
+    for key in sys.argv[1:] or SECTIONS:
+        SECTIONS[key]()

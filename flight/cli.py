@@ -133,6 +133,10 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
     p.add_argument("--reward-points", type=int, default=None, metavar="N",
                    help=f"the points of each action the reward sums over (default "
                         f"{M.reward_points}, the paper's)")
+    p.add_argument("--max-turn-deg", type=float, default=None, metavar="DEG",
+                   help=f"the widest turn of an action: the discrete set's 30 degree steps "
+                        f"and the continuous turn reach it (default {M.max_turn_deg:g}: the "
+                        f"paper's five)")
     p.add_argument("--refit-every", type=int, default=None, metavar="N",
                    help=f"refit a learned belief every N steps (default {M.refit_every})")
     p.add_argument("--config", default=None, metavar="TOML",

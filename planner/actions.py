@@ -12,6 +12,7 @@ rotated and translated, which keeps the tree search cheap.
 The same construction at any turn between the sharpest two (`ActionSet.action_at`) is the
 continuous action space that planner/bo_mcts.py searches; the five shapes are its points
 at 0, +-30 and +-60 degrees, and `ActionSet.offers` applies the same bounds rule to it.
+`turns_up_to` widens the set (and so the continuous space) past +-60 degrees.
 """
 
 from __future__ import annotations
@@ -38,6 +39,27 @@ CONTINUOUS = -2
 TURN_BACK_SWING = 0.6
 # The turn-back turns by this fraction of pi (171 degrees): a near U-turn.
 TURN_BACK_FRACTION = 0.95
+# The widest turn an action set may hold, degrees: the Hermite shape's curvature stays
+# within 13 % of its arc's up to here (0.4 % at 60, 2.0 % at 90, 5.9 % at 120;
+# tests/test_actions.py), and it stays apart from the 171 degree turn-back.
+MAX_TURN_DEG = 150.0
+# The discrete set's spacing, degrees (the paper's five: 0, +-30, +-60).
+TURN_STEP_DEG = 30.0
+
+
+def turns_up_to(max_turn_deg: float) -> tuple[float, ...]:
+    """The discrete turns, rad, right to left: the multiples of 30 degrees within
+    +-max_turn_deg, and +-max_turn_deg itself (60: the paper's five, the default's very
+    floats; 90: seven). ValueError outside (0, MAX_TURN_DEG]."""
+    if not (np.isfinite(max_turn_deg) and 0 < max_turn_deg <= MAX_TURN_DEG):
+        raise ValueError(f"the widest turn must be in (0, {MAX_TURN_DEG:g}] degrees, "
+                         f"got {max_turn_deg}")
+    step = np.pi / 6  # 30 degrees; k * step is bit for bit the default's k pi / 6
+    n = int(np.floor(max_turn_deg / TURN_STEP_DEG + 1e-9))
+    left = [k * step for k in range(1, n + 1)]
+    if not np.isclose(n * TURN_STEP_DEG, max_turn_deg, rtol=0, atol=1e-9):
+        left.append(float(np.radians(max_turn_deg)))
+    return tuple([-t for t in reversed(left)] + [0.0] + left)
 
 
 @dataclass(frozen=True)
@@ -186,6 +208,9 @@ class ActionSet:
             raise ValueError(f"samples per action must be a positive integer, got {self.samples}")
         if len(self.turns) < 1:
             raise ValueError("the action set needs at least one turn angle")
+        if not all(abs(t) <= np.radians(MAX_TURN_DEG) + 1e-12 for t in self.turns):
+            raise ValueError(f"every turn must be within +-{MAX_TURN_DEG:g} degrees, got "
+                             f"{np.degrees(self.turns).round(1).tolist()}")
         if self.bounds is not None:
             x0, x1, y0, y1 = self.bounds
             if not (x1 - x0 > 2 * self.margin and y1 - y0 > 2 * self.margin):
@@ -244,9 +269,10 @@ class ActionSet:
     @property
     def turn_bounds(self) -> tuple[float, float]:
         """The interval of heading changes (rad) the continuous space spans: that of the
-        discrete turns (+-60 degrees), where every shape follows its circular arc (the
-        Hermite curvature stays within 0.5 % of turn / length; it reaches 21 % at the
-        turn-back's 171 degrees) and the twin flies it at the cruise speed
+        discrete turns (+-60 degrees by default), where every shape follows its circular
+        arc (the Hermite curvature stays within 0.5 % of turn / length at 60 degrees, 2.0 %
+        at 90, 5.9 % at 120; it reaches 21 % at the turn-back's 171 degrees) and the twin
+        flies it at the cruise speed up to 1.59 m/s at 90 degrees
         (vehicle.reference.cornering_speed)."""
         return float(min(self.turns)), float(max(self.turns))
 

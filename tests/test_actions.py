@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from planner.actions import CONTINUOUS, TURN_BACK_SWING, ActionSet, Pose
+from planner.actions import CONTINUOUS, TURN_BACK_SWING, ActionSet, Pose, turns_up_to
 
 
 def numeric_arc_length(action):
@@ -224,3 +224,80 @@ def test_the_vectorised_check_of_a_turn_grid_agrees_with_each_action(args):
     turns = np.linspace(_lo, _hi, 61)
     mask = _CONTINUOUS.offered_turns(pose, turns)
     assert list(mask) == [_CONTINUOUS.offers(_CONTINUOUS.action_at(pose, t)) for t in turns]
+
+
+# --- turns past +-60 degrees (turns_up_to, the mission's max_turn_deg) --------------------
+def test_the_widened_sets_keep_the_papers_five_bit_for_bit_and_refuse_absurd_turns():
+    # 60 degrees is the default's very floats (so every seeded result stays as it was).
+    assert turns_up_to(60.0) == ActionSet().turns
+    assert np.degrees(turns_up_to(90.0)) == pytest.approx([-90, -60, -30, 0, 30, 60, 90])
+    assert np.degrees(turns_up_to(75.0)) == pytest.approx([-75, -60, -30, 0, 30, 60, 75])
+    assert ActionSet(turns=turns_up_to(120.0)).turn_bounds == pytest.approx(
+        (-2 * np.pi / 3, 2 * np.pi / 3))
+    for bad in (0.0, -30.0, 151.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="widest turn"):
+            turns_up_to(bad)
+    with pytest.raises(ValueError, match="within"):
+        ActionSet(turns=(0.0, np.radians(170.0)))
+
+
+# The Hermite fit's largest curvature error relative to the arc's turn / length, measured
+# (three-point rule) as 2.04 % at 90 degrees, 5.93 % at 120 and 12.98 % at 150: the bound
+# each wider shape is held to, with ~10 % of it for the rule's and the fit's rounding.
+_WIDE_BEND = {90.0: 0.0225, 120.0: 0.065, 150.0: 0.143}
+
+
+@pytest.mark.parametrize("degrees", sorted(_WIDE_BEND))
+def test_wider_shapes_bend_near_their_arcs(degrees):
+    s = ActionSet(length=1.0, turns=turns_up_to(degrees))
+    for a, turn in zip(s.all_actions(Pose(0.3, -0.2, 0.7)), s.turns, strict=True):
+        k = _curvature_by_three_points(a)
+        arc = turn / s.length
+        # Within 60 degrees the 2 % of the paper's five; past it, the measured bound above.
+        tol = 0.02 if abs(turn) <= np.pi / 3 + 1e-12 else _WIDE_BEND[degrees]
+        np.testing.assert_allclose(k, arc, atol=tol * abs(arc) + 1e-6)
+        if turn != 0.0:  # (the straight one's curvature is rounding noise around 0)
+            assert np.all(np.sign(k) == np.sign(turn))  # never bends the other way
+
+
+_WIDE = {d: ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING,
+                      turns=turns_up_to(d)) for d in (90.0, 120.0)}
+
+
+@settings(max_examples=150, deadline=None)
+@given(_near_wall, st.sampled_from(sorted(_WIDE)), st.floats(-1.0, 1.0))
+def test_a_wider_continuous_action_keeps_every_guarantee(args, degrees, fraction):
+    s = _WIDE[degrees]
+    pose = _pose_near_wall(args)
+    turn = fraction * s.turn_bounds[1]
+    a = s.action_at(pose, turn)
+    np.testing.assert_allclose(a.position(np.array([0.0]))[0], pose.xy, atol=1e-12)
+    t0 = a.derivative(np.array([0.0]))[0]
+    assert np.angle(np.exp(1j * (np.arctan2(t0[1], t0[0]) - pose.heading))) == \
+        pytest.approx(0.0, abs=1e-9)
+    assert np.angle(np.exp(1j * (a.end.heading - pose.heading - turn))) == \
+        pytest.approx(0.0, abs=1e-9)
+    assert numeric_arc_length(a) == pytest.approx(a.length, abs=1e-6)
+    # The bounds rule against the points themselves, and the vectorised check agrees.
+    inside = np.abs(pose.xy).max() <= AREA - TURN_BACK_SWING
+    if inside:
+        assert s.offers(a) == bool(np.abs(a.points).max() <= AREA - TURN_BACK_SWING)
+    assert bool(s.offered_turns(pose, np.array([turn]))[0]) == s.offers(a)
+
+
+@pytest.mark.parametrize("degrees", [90.0, 120.0, 150.0])
+def test_a_long_random_walk_of_wider_turns_never_leaves_the_area(degrees):
+    # The mission's TURN_BACK_SWING margin, measured for the five, holds for the wider
+    # sets too: from any pose their offered actions reach, a turn-back stays inside.
+    s = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING,
+                  turns=turns_up_to(degrees))
+    worst = 0.0
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        pose = Pose(0.0, 0.0, 0.0)
+        for _ in range(2000):
+            offered = s.actions(pose)
+            a = offered[int(rng.integers(len(offered)))]
+            worst = max(worst, float(np.abs(a.points).max()))
+            pose = a.end
+    assert worst <= AREA

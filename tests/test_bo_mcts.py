@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_actions import AREA, _pose_near_wall, numeric_arc_length
 
-from planner.actions import CONTINUOUS, TURN_BACK_SWING, ActionSet, Pose
+from planner.actions import CONTINUOUS, TURN_BACK_SWING, ActionSet, Pose, turns_up_to
 from planner.bo_mcts import BOMCTS, ActionBO, TurnGP, maximise_ucb
 from planner.gp import GaussianProcess
 from planner.kernels import RBF
@@ -18,6 +18,9 @@ from planner.reward import trajectory_reward
 
 ACTIONS = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING)
 LO, HI = ACTIONS.turn_bounds
+# The set widened to +-120 degrees (nine discrete turns; the mission's max_turn_deg).
+WIDE = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING,
+                 turns=turns_up_to(120.0))
 
 
 def belief(n=60, seed=0):
@@ -41,25 +44,28 @@ _reachable_near_wall = st.tuples(st.floats(_EDGE - 1.5, _EDGE), st.floats(-_EDGE
                                  st.floats(-np.pi, np.pi), st.integers(0, 3))
 
 
+@pytest.mark.parametrize("actions", [ACTIONS, WIDE], ids=["60 degrees", "120 degrees"])
 @settings(max_examples=20, deadline=None)
 @given(_reachable_near_wall, st.integers(0, 2**16))
-def test_every_action_the_tree_tries_keeps_the_constraints(args, seed):
+def test_every_action_the_tree_tries_keeps_the_constraints(actions, args, seed):
     # Near the walls, with widening forced early (k = 3: a node widens from N = 3), every
     # node of the tree flies an action the bounds rule offers, from its parent's end pose
-    # along its heading, at the stated length, turning within the bounds (or turning back).
+    # along its heading, at the stated length, turning within the bounds (or turning back),
+    # for the paper's span and for the widest set measured (120 degrees).
+    lo, hi = actions.turn_bounds
     pose = _pose_near_wall(args)
     search = BOMCTS(2, 60, settings=ActionBO(widen_k=3.0))
     gp = belief(seed=seed % 7)
     root_actions = []
-    result = search.search(Lookahead(gp, 5.0), pose, ACTIONS, np.random.default_rng(seed))
+    result = search.search(Lookahead(gp, 5.0), pose, actions, np.random.default_rng(seed))
     root = Node((), pose, 0, None, children=list(result.children))
     for node in _walk(root):
         for child in node.children:
             a = child.action
             root_actions.append(a)
             assert a.start == node.pose and child.pose == a.end
-            assert ACTIONS.offers(a) or [c.action.name for c in node.children] == ["turn-back"]
-            assert LO <= a.turn <= HI or a.name == "turn-back"
+            assert actions.offers(a) or [c.action.name for c in node.children] == ["turn-back"]
+            assert lo <= a.turn <= hi or a.name == "turn-back"
             # The mission's margin rule: whatever the tree tries stays in the area.
             assert np.abs(a.points).max() <= AREA
     for a in root_actions[:6]:  # quadrature is slow: the first few
@@ -235,3 +241,28 @@ def test_the_commands_take_the_continuous_names(tmp_path, capsys):
                  "1", "--out", str(tmp_path / "fly"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("bopomdp: error:") and "bopomdp-continuous" in err
+
+
+def test_the_mission_widens_the_turns_to_max_turn_deg(tmp_path):
+    import json
+
+    from flight.cli import main
+    from flight.mission.build import make_action_set
+    from flight.mission.config import MissionConfig
+    from twin.models.terrain_gen import two_pits
+
+    terrain = two_pits(np.random.default_rng(0))
+    # The default is the paper's five, the very floats (every seeded result stays).
+    assert make_action_set(MissionConfig(), terrain).turns == ActionSet().turns
+    wide = make_action_set(MissionConfig(max_turn_deg=90), terrain)
+    assert wide.size == 7 and wide.turn_bounds == pytest.approx((-np.pi / 2, np.pi / 2))
+    # The flag reaches the flight: its record holds it, and every step turns within it
+    # (or turns back).
+    out = tmp_path / "fly"
+    assert main(["fly", "--link", "kinematic", "--planner", "bopomdp-continuous",
+                 "--max-turn-deg", "90", "--steps", "6", "--depth", "2", "--quiet",
+                 "--rerun", "off", "--out", str(out)]) == 0
+    assert json.loads((out / "run.json").read_text())["config"]["max_turn_deg"] == 90.0
+    heading = np.loadtxt(out / "steps.csv", delimiter=",", skiprows=1, usecols=7)
+    turns = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(heading)))))
+    assert np.all((turns <= 90 + 1e-6) | np.isclose(turns, 171, atol=1e-6))

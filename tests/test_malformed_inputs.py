@@ -53,6 +53,8 @@ BAD_VALUES = {
                                          ("rbf", "matern32", "matern52", "exponential")),
     "grid": st.integers(max_value=1),
     "speed": st.floats(max_value=0.0499),  # 1e-6 m/s once grew to 7.8 GB and died
+    "max_turn_deg": st.one_of(st.floats(max_value=0.0), st.floats(min_value=150.001),
+                              st.text(max_size=5)),
     "unknown_key": st.integers(),
 }
 

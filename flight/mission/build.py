@@ -7,7 +7,7 @@ import numpy as np
 
 from flight.mission.config import MissionConfig
 from flight.mission.streams import terrain_stream
-from planner.actions import TURN_BACK_SWING, ActionSet
+from planner.actions import TURN_BACK_SWING, ActionSet, turns_up_to
 from planner.gp import GaussianProcess
 from planner.hyper import HyperLearner, HyperPriors, LearningConfig, LogNormalPrior
 from planner.kernels import make_kernel
@@ -96,12 +96,12 @@ def build_planner(config: MissionConfig, rng: np.random.Generator):
 
 
 def make_action_set(config: MissionConfig, terrain: Terrain) -> ActionSet:
-    """The paper's five splines, kept `margin` metres inside the terrain plus
-    TURN_BACK_SWING action lengths, the most a turn-back swings out from any pose the
-    actions can reach (tests: test_a_long_random_walk_never_leaves_the_area), so no sample
-    leaves the area."""
+    """The paper's five splines (or the set widened to max_turn_deg), kept `margin` metres
+    inside the terrain plus TURN_BACK_SWING action lengths, the most a turn-back swings out
+    from any pose the actions can reach (tests: test_a_long_random_walk_never_leaves_the_area
+    and its wider-turn twin), so no sample leaves the area."""
     return ActionSet(length=float(config.action_length), samples=int(config.reward_points),
-                     bounds=terrain.bounds,
+                     turns=turns_up_to(config.max_turn_deg), bounds=terrain.bounds,
                      margin=float(config.margin)
                      + TURN_BACK_SWING * float(config.action_length))
 

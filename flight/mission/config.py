@@ -14,8 +14,10 @@ from typing import Any
 
 from flight.config import (
     ConfigError,
+    Rule,
     from_mapping,
     integer,
+    is_number,
     load_toml,
     number,
     one_of,
@@ -36,6 +38,7 @@ from flight.limits import (
     MAX_SAMPLES,
     MAX_STEPS,
 )
+from planner.actions import MAX_TURN_DEG
 from planner.hyper import MEAN_MODELS
 from planner.kernels import KERNELS
 from planner.planners import PLANNERS
@@ -63,7 +66,10 @@ BELIEFS = ("exact", "local", "sparse")
 MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
 LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
-                  "belief", "samples_per_action", "reward_points", "range_rate_hz")
+                  "belief", "samples_per_action", "reward_points", "range_rate_hz",
+                  "max_turn_deg")
+MAX_TURN = Rule(f"a number of degrees in (0, {MAX_TURN_DEG:g}]",
+                lambda v: is_number(v) and 0 < v <= MAX_TURN_DEG, float)
 
 
 @dataclass(frozen=True)
@@ -88,6 +94,10 @@ class MissionConfig:
         readings, within one; at least one an action (range_rate_hz x action_length /
         speed >= 1). A MAVLink vehicle sends what its sensor sends; the limits assume
         this rate for it too.
+    max_turn_deg: the widest turn of an action, degrees (in (0, 150]): the discrete set
+        is the multiples of 30 degrees within +-max_turn_deg and +-max_turn_deg itself
+        (60: the paper's five; 90: seven), and the continuous planners' turn spans it
+        (planner.actions.turns_up_to).
     margin: how far inside the terrain's edges samples must stay, metres (>= 0).
     kappa: exploration-exploitation weight of Eq. traj_val_belief (>= 0).
     depth: MCTS look-ahead in actions (> 0; the paper: 3).
@@ -133,6 +143,7 @@ class MissionConfig:
     reward_points: int = setting(8, integer(1, high=MAX_SAMPLES))
     samples_per_action: int = setting(8, integer(1, high=MAX_SAMPLES))
     range_rate_hz: float = setting(20.0, number(0, strict=True))
+    max_turn_deg: float = setting(60.0, MAX_TURN)
     margin: float = setting(0.1, number(0))
     kappa: float = setting(10.0, number(0))
     depth: int = setting(3, integer(1, high=MAX_DEPTH))
