@@ -20,8 +20,8 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    spline), at the equal-time iteration counts and at 300; and the discrete tree's time
    at 130 iterations as a multiple of its time at 300 (each pose by each in turn).
 5. Turns past +-60 degrees (max_turn_deg 90 and 120: seven and nine discrete actions,
-   the continuous turn over the same span), depth 4: bopomdp at 120, 150 and 300
-   iterations and bopomdp-continuous at 90, 120 and 180 on the wider set, as multiples of
+   the continuous turn over the same span), depth 4: bopomdp at 80, 100, 120 and 300
+   iterations and bopomdp-continuous at 60, 75, 90 and 180 on the wider set, as multiples of
    bopomdp's time at 300 on the five, each pose planned by each in turn (the equal-time
    counts of the wider sets' experiments come from here).
 
@@ -181,7 +181,7 @@ def proposal_share() -> None:
 def wider_turns() -> None:
     from planner.planners import PlannerConfig, make_planner
 
-    discrete, continuous = (120, 150, 300), (90, 120, 180)
+    discrete, continuous = (80, 100, 120, 300), (60, 75, 90, 180)
     for degrees in (90, 120):
         print(f"5. depth 4, max_turn_deg {degrees}: bopomdp at {' / '.join(map(str, discrete))}"
               f" and bopomdp-continuous at {' / '.join(map(str, continuous))} iterations on "

@@ -39,6 +39,12 @@ def load(run: Path, planner: str):
     return results, mission
 
 
+def _settings(mission: dict) -> str:
+    """The settings that may differ between paired runs (earlier runs flew 60 degrees)."""
+    return (f"{mission.get('iterations')} iterations, widest turn "
+            f"{mission.get('max_turn_deg', 60.0):g} degrees")
+
+
 def main(argv: list[str]) -> None:
     if len(argv) != 4:
         raise SystemExit("usage: paired_runs.py RUN_A PLANNER_A RUN_B PLANNER_B")
@@ -50,8 +56,7 @@ def main(argv: list[str]) -> None:
     for r in a:
         if r.trial in starts and not np.array_equal(r.path[0], starts[r.trial]):
             raise SystemExit(f"paired_runs: error: trial {r.trial} starts differently")
-    out = {"a": f"{argv[1]} ({ma.get('iterations')} iterations)",
-           "b": f"{argv[3]} ({mb.get('iterations')} iterations)",
+    out = {"a": f"{argv[1]} ({_settings(ma)})", "b": f"{argv[3]} ({_settings(mb)})",
            "median_planning_time_s": {
                "a": float(np.median(np.concatenate([r.planning_time_s for r in a]))),
                "b": float(np.median(np.concatenate([r.planning_time_s for r in b])))},

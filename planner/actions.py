@@ -54,9 +54,9 @@ def turns_up_to(max_turn_deg: float) -> tuple[float, ...]:
     if not (np.isfinite(max_turn_deg) and 0 < max_turn_deg <= MAX_TURN_DEG):
         raise ValueError(f"the widest turn must be in (0, {MAX_TURN_DEG:g}] degrees, "
                          f"got {max_turn_deg}")
-    step = np.pi / 6  # 30 degrees; k * step is bit for bit the default's k pi / 6
     n = int(np.floor(max_turn_deg / TURN_STEP_DEG + 1e-9))
-    left = [k * step for k in range(1, n + 1)]
+    # np.radians(30) and (60) are bit for bit the default's pi / 6 and pi / 3.
+    left = [float(np.radians(k * TURN_STEP_DEG)) for k in range(1, n + 1)]
     if not np.isclose(n * TURN_STEP_DEG, max_turn_deg, rtol=0, atol=1e-9):
         left.append(float(np.radians(max_turn_deg)))
     return tuple([-t for t in reversed(left)] + [0.0] + left)

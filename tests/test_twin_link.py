@@ -7,7 +7,7 @@ import pytest
 
 from flight.links.protocol import RangeSamples
 from flight.links.twin import TwinLink, make_twin_link
-from planner.actions import ActionSet, Pose
+from planner.actions import ActionSet, Pose, turns_up_to
 from twin.models.terrain_gen import make_terrain
 from twin.sim import WindConfig
 
@@ -82,6 +82,22 @@ def test_tracks_turns_between_the_five(hills):
         # A reading every 1/20 s of the flight, all but the 1 % dropouts valid.
         assert abs(len(samples.z) - 20 * samples.info.duration_s) <= 1
         assert samples.valid.sum() >= len(samples.z) - 3
+
+
+def test_tracks_turns_past_sixty_degrees(hills):
+    # The widest shapes a mission may fly (max_turn_deg up to 150): the sharpest bend,
+    # 2.78 1/m at 150 degrees over 1 m (the Hermite fit's, 13 % over its arc's 2.62),
+    # needs 2.78 m/s^2 at 1 m/s, inside the 4 m/s^2 max_lateral_accel, so these too are
+    # flown at the cruise speed, within the five's 10 cm tracking and 15 cm end bounds.
+    aset = ActionSet(length=1.0, turns=turns_up_to(150.0))
+    link = make_twin_link(hills, ALT, np.random.default_rng(8), ptam_drift=0.0)
+    link.start(Pose(-1.5, -0.5, 0.3), ALT)
+    for degrees in (90.0, -120.0, 150.0, -75.0):
+        action = aset.action_at(link.pose(), np.radians(degrees))
+        assert link.action_speed(action) == 1.0
+        samples = link.fly(action)
+        assert samples.info.truth.tracking_rms_m < 0.10, (degrees, samples.info)
+        assert np.linalg.norm(link.true_state().position[:2] - action.end.xy) < 0.15
 
 
 def test_wind_really_perturbs_the_vehicle(hills):
