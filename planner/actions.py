@@ -118,8 +118,9 @@ def _hermite_shape(turn: float) -> np.ndarray:
         # A cubic Bezier follows an arc of radius R through angle t best with handles of
         # length h = 4/3 R tan(t/4); a Hermite cubic's end tangents are three times its
         # Bezier handles (C'(0) = 3 (b1 - b0)), so m = 4 R tan(t/4), R = 1/|t| for unit
-        # length. Curvature then stays within 0.5 % of the arc's 1/R for |t| <= 60 deg
-        # (tests/test_actions.py), 21 % for the 171 deg turn-back.
+        # length. Curvature then stays within 0.5 % of the arc's 1/R for |t| <= 60 deg,
+        # 2.0 % at 90, 5.9 % at 120, 13 % at 150 (tests/test_actions.py), 20 % for the
+        # 171 deg turn-back.
         alpha = 4.0 * np.tan(abs(turn) / 4.0) / abs(turn)
         m0, m1 = alpha * t0, alpha * t1
         # Hermite basis in power form: C = p0 + m0 u + (3(p1-p0) - 2 m0 - m1) u^2
@@ -271,7 +272,7 @@ class ActionSet:
         """The interval of heading changes (rad) the continuous space spans: that of the
         discrete turns (+-60 degrees by default), where every shape follows its circular
         arc (the Hermite curvature stays within 0.5 % of turn / length at 60 degrees, 2.0 %
-        at 90, 5.9 % at 120; it reaches 21 % at the turn-back's 171 degrees) and the twin
+        at 90, 5.9 % at 120; it reaches 20 % at the turn-back's 171 degrees) and the twin
         flies it at the cruise speed up to 1.59 m/s at 90 degrees
         (vehicle.reference.cornering_speed)."""
         return float(min(self.turns)), float(max(self.turns))
