@@ -23,15 +23,17 @@ PRIVATE_ALLOWED = {("os", "_exit")}
 LAYERS = {"planner": set(), "vehicle": {"planner"}, "twin": {"planner", "vehicle"},
           "flight": {"planner", "vehicle", "twin"}}
 # Within flight: who may import whom (links are the bottom; cli the top).
-# config, limits, lifeline, reaper and interrupt are the base layer: they import no other
-# part of flight, and every part may use them (BASE is added to each below).
-BASE = {"config", "limits", "lifeline", "reaper", "interrupt"}
+# config, limits, exits, lifeline, reaper and interrupt are the base layer: they import no
+# other part of flight but each other, and every part may use them (BASE is added to each
+# below).
+BASE = {"config", "limits", "exits", "lifeline", "reaper", "interrupt"}
 FLIGHT_LAYERS = {name: deps | BASE for name, deps in {
     "config": set(),
     "limits": set(),
     "lifeline": set(),
     "reaper": set(),
     "interrupt": set(),
+    "exits": set(),
     "links": {"links"},
     "output": {"output"},
     "mission": {"mission", "links", "output"},
