@@ -3,7 +3,7 @@
 Run: .venv/bin/python benchmarks/bench_refit.py [--sizes 400,4000,12800,100000]
      [--full-n 2000] [--parts 1,2,3,4]
 On `hills` (10 x 10 m), n readings along a mission-like path (mission_data.py, 5 cm noise),
-the mission's priors and "bayes" mean (planner.hyper, flight.mission.build.hyper_priors).
+the mission's priors and default mean model (planner.hyper, flight.mission.build.hyper_priors).
 
 1. Cost. The sparse map (VFE) is built with the configured kernel and fitted once, its
    statistics summed again (a mission's first fits, which move the kernel most, come while
@@ -50,7 +50,7 @@ PRIORS = hyper_priors(CONFIG)
 
 
 def fit(belief, max_points: int = 400):
-    return fit_hyperparameters(belief, PRIORS, "bayes", max_points, c0=CONFIG.prior_mean)
+    return fit_hyperparameters(belief, PRIORS, CONFIG.mean_model, max_points, c0=CONFIG.prior_mean)
 
 
 def refit_cost(terrain, sizes: list[int]) -> None:
