@@ -89,12 +89,14 @@ def test_bad_action_sets_are_refused():
         ActionSet(bounds=(0, 1, 0, 1), margin=0.6)
 
 
-def test_a_long_random_walk_never_leaves_the_area():
+@pytest.mark.parametrize("degrees", [60.0, 90.0, 120.0, 150.0])
+def test_a_long_random_walk_never_leaves_the_area(degrees):
     # The mission's rule: action bounds TURN_BACK_SWING action lengths inside the mapped
     # area. From any pose the offered actions reach, a turn-back then stays inside: random
-    # walks of 5 x 2000 actions (turn-backs included) keep every sample inside the area.
-    area = 5.0
-    s = ActionSet(bounds=(-area, area, -area, area), margin=TURN_BACK_SWING)
+    # walks of 5 x 2000 actions (turn-backs included) keep every sample inside the area,
+    # for the paper's five (60 degrees) and for the wider sets of max_turn_deg.
+    s = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING,
+                  turns=turns_up_to(degrees))
     worst = 0.0
     for seed in range(5):
         rng = np.random.default_rng(seed)
@@ -104,7 +106,7 @@ def test_a_long_random_walk_never_leaves_the_area():
             a = offered[int(rng.integers(len(offered)))]
             worst = max(worst, float(np.abs(a.points).max()))
             pose = a.end
-    assert worst <= area
+    assert worst <= AREA
 
 
 def _curvature_by_three_points(action, n: int = 400) -> np.ndarray:
@@ -158,11 +160,9 @@ def _pose_near_wall(args) -> Pose:
     return Pose(float(x), float(y), float(heading + side * np.pi / 2))
 
 
-@settings(max_examples=150, deadline=None)
-@given(_near_wall, st.floats(_lo, _hi))
-def test_a_continuous_action_keeps_every_guarantee_of_the_five(args, turn):
-    pose = _pose_near_wall(args)
-    a = _CONTINUOUS.action_at(pose, turn)
+def _assert_guarantees(s: ActionSet, pose: Pose, turn: float) -> None:
+    """Every guarantee of the five for the shape turning by `turn` from `pose`."""
+    a = s.action_at(pose, turn)
     # Starts at the pose, leaving along its heading (continuity with the previous action).
     np.testing.assert_allclose(a.position(np.array([0.0]))[0], pose.xy, atol=1e-12)
     t0 = a.derivative(np.array([0.0]))[0]
@@ -173,16 +173,21 @@ def test_a_continuous_action_keeps_every_guarantee_of_the_five(args, turn):
         pytest.approx(0.0, abs=1e-9)
     assert numeric_arc_length(a) == pytest.approx(a.length, abs=1e-6)
     # Samples at equal arc length: 1025-point table, linear interpolation, ~1e-6 m.
-    s = np.array([quad(lambda u: float(np.linalg.norm(a.derivative(np.array([u]))[0])),
-                       0.0, ui)[0] for ui in a.sample_u])
-    np.testing.assert_allclose(s, np.arange(1, 9) / 8 * a.length, atol=1e-5)
-    # The bounds rule, checked against the points themselves: an offered action from a
-    # start inside the margin keeps every sample inside it.
-    inside = np.abs(pose.xy).max() <= AREA - TURN_BACK_SWING
-    if _CONTINUOUS.offers(a) and inside:
-        assert np.abs(a.points).max() <= AREA - TURN_BACK_SWING
-    if not _CONTINUOUS.offers(a) and inside:
-        assert np.abs(a.points).max() > AREA - TURN_BACK_SWING
+    arc = np.array([quad(lambda u: float(np.linalg.norm(a.derivative(np.array([u]))[0])),
+                         0.0, ui)[0] for ui in a.sample_u])
+    np.testing.assert_allclose(arc, np.arange(1, 9) / 8 * a.length, atol=1e-5)
+    # The bounds rule against the points themselves (from a start inside the margin, an
+    # action is offered exactly when every sample stays inside), and the vectorised check
+    # agrees.
+    if np.abs(pose.xy).max() <= AREA - TURN_BACK_SWING:
+        assert s.offers(a) == bool(np.abs(a.points).max() <= AREA - TURN_BACK_SWING)
+    assert bool(s.offered_turns(pose, np.array([turn]))[0]) == s.offers(a)
+
+
+@settings(max_examples=150, deadline=None)
+@given(_near_wall, st.floats(_lo, _hi))
+def test_a_continuous_action_keeps_every_guarantee_of_the_five(args, turn):
+    _assert_guarantees(_CONTINUOUS, _pose_near_wall(args), turn)
 
 
 def test_the_continuous_space_passes_through_the_five_and_refuses_wider_turns():
@@ -268,36 +273,6 @@ _WIDE = {d: ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING,
 @given(_near_wall, st.sampled_from(sorted(_WIDE)), st.floats(-1.0, 1.0))
 def test_a_wider_continuous_action_keeps_every_guarantee(args, degrees, fraction):
     s = _WIDE[degrees]
-    pose = _pose_near_wall(args)
-    turn = fraction * s.turn_bounds[1]
-    a = s.action_at(pose, turn)
-    np.testing.assert_allclose(a.position(np.array([0.0]))[0], pose.xy, atol=1e-12)
-    t0 = a.derivative(np.array([0.0]))[0]
-    assert np.angle(np.exp(1j * (np.arctan2(t0[1], t0[0]) - pose.heading))) == \
-        pytest.approx(0.0, abs=1e-9)
-    assert np.angle(np.exp(1j * (a.end.heading - pose.heading - turn))) == \
-        pytest.approx(0.0, abs=1e-9)
-    assert numeric_arc_length(a) == pytest.approx(a.length, abs=1e-6)
-    # The bounds rule against the points themselves, and the vectorised check agrees.
-    inside = np.abs(pose.xy).max() <= AREA - TURN_BACK_SWING
-    if inside:
-        assert s.offers(a) == bool(np.abs(a.points).max() <= AREA - TURN_BACK_SWING)
-    assert bool(s.offered_turns(pose, np.array([turn]))[0]) == s.offers(a)
+    _assert_guarantees(s, _pose_near_wall(args), fraction * s.turn_bounds[1])
 
 
-@pytest.mark.parametrize("degrees", [90.0, 120.0, 150.0])
-def test_a_long_random_walk_of_wider_turns_never_leaves_the_area(degrees):
-    # The mission's TURN_BACK_SWING margin, measured for the five, holds for the wider
-    # sets too: from any pose their offered actions reach, a turn-back stays inside.
-    s = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING,
-                  turns=turns_up_to(degrees))
-    worst = 0.0
-    for seed in range(5):
-        rng = np.random.default_rng(seed)
-        pose = Pose(0.0, 0.0, 0.0)
-        for _ in range(2000):
-            offered = s.actions(pose)
-            a = offered[int(rng.integers(len(offered)))]
-            worst = max(worst, float(np.abs(a.points).max()))
-            pose = a.end
-    assert worst <= AREA
