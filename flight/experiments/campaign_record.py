@@ -92,11 +92,7 @@ class OutcomeLog:
         self.path = folder / OUTCOMES_FILE
         self.finished: dict[tuple[str, int], dict[str, Any]] = {}
         if self.path.exists():
-            try:
-                records = read_json_lines(self.path, check_outcome, "a run's outcome")
-            except ValueError as exc:
-                raise ConfigError(str(exc)) from None
-            for rec in records:
+            for rec in read_json_lines(self.path, check_outcome, "a run's outcome"):
                 self.finished[(rec["fault"], rec["seed"])] = rec
         self._log = AppendLog(self.path)
 

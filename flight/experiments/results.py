@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from flight.config import ConfigError
 from flight.experiments.executors import Job
 from flight.experiments.trial import TrialResult
 from flight.output.durable import AppendLog, read_json_lines
@@ -83,11 +82,7 @@ class ResultsLog:
         self.path = Path(path)
         self.finished: dict[tuple[str, str, int], dict[str, Any]] = {}
         if self.path.exists():
-            try:
-                records = read_json_lines(self.path, check_record, "a result record")
-            except ValueError as exc:
-                raise ConfigError(str(exc)) from None
-            for rec in records:
+            for rec in read_json_lines(self.path, check_record, "a result record"):
                 self._keep(rec)
         self._log = AppendLog(self.path)
 

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from flight.config import ConfigError
+
 # What a full disk looks like to a write: no space, past the file-size limit, past a quota.
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
@@ -76,7 +78,8 @@ class AppendLog:
 def read_json_lines(path: Path, check, what: str) -> list[dict[str, Any]]:
     """The records of an AppendLog of JSON lines at `path`: a last line cut short by a kill
     is dropped from the file (the write it interrupted), every other line must parse and
-    pass check(record) (ValueError), else ValueError naming the line as not `what`."""
+    pass check(record) (ValueError), else ConfigError (a ValueError: bad input, one line)
+    naming the line as not `what`."""
     data = path.read_bytes()
     cut = data.rfind(b"\n") + 1
     if cut < len(data):
@@ -89,7 +92,7 @@ def read_json_lines(path: Path, check, what: str) -> list[dict[str, Any]]:
             rec = json.loads(line)
             check(rec)
         except ValueError as exc:
-            raise ValueError(f"{path}: line {n} is not {what}: {exc}") from None
+            raise ConfigError(f"{path}: line {n} is not {what}: {exc}") from None
         records.append(rec)
     return records
 
