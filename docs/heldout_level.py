@@ -4,7 +4,8 @@ held-out-style flights against a flat plane at the true mean height).
     MUJOCO_GL=egl .venv/bin/python docs/heldout_level.py STEPS TRIALS [TERRAIN_FILE SIZE]
 
 Flies `bopomdp fly`'s defaults (the twin, BO-POMDP, kappa 10, the learned belief) as
-`bopomdp experiment --link twin` does (the same streams per trial, no defence), over
+`bopomdp experiment --link twin` does (flight.experiments.trial.fly_trial: the same
+streams per trial, no defence), over
 examples/heldout.npy (20 x 20 m) by default, and prints per trial:
   learned/flat   the final map's RMSE over the flat plane's (the target: < 1 at 20 steps,
                  <= 0.85 at 60);
@@ -28,12 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from flight.experiments.trial import build_terrain  # noqa: E402
-from flight.links.twin import mission_twin_link  # noqa: E402
-from flight.mission.build import build_planner, make_learner  # noqa: E402
+from flight.experiments.trial import fly_trial  # noqa: E402
 from flight.mission.config import MissionConfig, parse_terrain_size  # noqa: E402
-from flight.mission.loop import run_mission  # noqa: E402
-from flight.mission.streams import learning_stream, mission_streams, planner_index  # noqa: E402
 
 SEEN_M = 1.0  # a grid point within this of a reading counts as seen (the kernel's scale)
 
@@ -43,14 +40,7 @@ def rmse(err: np.ndarray) -> float:
 
 
 def fly(mission: MissionConfig, trial: int) -> dict[str, float]:
-    terrain = build_terrain(mission)
-    index = planner_index("bopomdp")
-    start_rng, planner_rng, sensor_rng = mission_streams(mission.seed, trial, index)
-    link = mission_twin_link(terrain, mission, sensor_rng)
-    result = run_mission(mission, link, build_planner(mission, planner_rng), terrain,
-                         start_rng, learner=make_learner(mission, learning_stream(
-                             mission.seed, trial, index)))
-    link.close()
+    result, terrain = fly_trial(mission, "bopomdp", trial, "twin")
     belief, flat = result.belief, result.metrics["flat_rmse"]
     X = terrain.grid(mission.grid)
     truth = terrain.height(X)

@@ -18,7 +18,7 @@ from flight.experiments.config import ExperimentConfig
 from flight.links.kinematic import KinematicLink
 from flight.mission.build import build_planner, make_learner, mission_terrain
 from flight.mission.config import MissionConfig
-from flight.mission.loop import run_mission
+from flight.mission.loop import MissionResult, run_mission
 from flight.mission.streams import learning_stream, mission_streams, planner_index
 from twin.models.terrain_gen import Terrain
 
@@ -128,14 +128,16 @@ def pit_radius(config: ExperimentConfig, terrain: Terrain) -> float:
     return config.pit_radius if config.pit_radius is not None else 0.1 * min(terrain.size)
 
 
-def run_trial(config: ExperimentConfig, planner: str, trial: int) -> TrialResult:
-    """Fly one (planner, trial) on the experiment's link (kinematic or twin); a pure
-    function of its arguments (apart from planning_time_s)."""
-    mission = replace(config.mission, planner=planner)
+def fly_trial(mission: MissionConfig, planner: str, trial: int,
+              link_kind: str = "kinematic") -> tuple[MissionResult, Terrain]:
+    """Fly one (planner, trial) of `mission` on the link `link_kind` ("kinematic" or
+    "twin") with the trial's streams; the mission's result (its final belief included) and
+    the terrain it flew."""
+    mission = replace(mission, planner=planner)
     terrain = build_terrain(mission)
     index = planner_index(planner)
     start_rng, planner_rng, sensor_rng = mission_streams(mission.seed, trial, index)
-    if config.link == "twin":
+    if link_kind == "twin":
         from flight.links.twin import mission_twin_link
 
         link = mission_twin_link(terrain, mission, sensor_rng)
@@ -146,10 +148,17 @@ def run_trial(config: ExperimentConfig, planner: str, trial: int) -> TrialResult
                          learner=make_learner(mission, learning_stream(mission.seed, trial,
                                                                        index)))
     link.close()
+    return result, terrain
+
+
+def run_trial(config: ExperimentConfig, planner: str, trial: int) -> TrialResult:
+    """Fly one (planner, trial) on the experiment's link (kinematic or twin); a pure
+    function of its arguments (apart from planning_time_s)."""
+    result, terrain = fly_trial(config.mission, planner, trial, config.link)
     both = None
     if terrain.name == "two_pits":
         both = sampled_all_pits(result.samples_xy, pit_centres(terrain),
                                 pit_radius(config, terrain))
     return TrialResult(planner, trial, result.path, result.rewards, result.accumulated,
                        result.metrics, both, result.planning_time_s, result.samples_xy,
-                       band_fraction(mission, result.samples_xy))
+                       band_fraction(config.mission, result.samples_xy))

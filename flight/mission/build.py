@@ -98,8 +98,8 @@ def build_planner(config: MissionConfig, rng: np.random.Generator):
 def make_action_set(config: MissionConfig, terrain: Terrain) -> ActionSet:
     """The paper's five splines (or the set widened to max_turn_deg), kept `margin` metres
     inside the terrain plus TURN_BACK_SWING action lengths, the most a turn-back swings out
-    from any pose the actions can reach (tests: test_a_long_random_walk_never_leaves_the_area
-    and its wider-turn twin), so no sample leaves the area."""
+    from any pose the actions can reach (tests: test_a_long_random_walk_never_leaves_the_area,
+    for the five and the wider sets), so no sample leaves the area."""
     return ActionSet(length=float(config.action_length), samples=int(config.reward_points),
                      turns=turns_up_to(config.max_turn_deg), bounds=terrain.bounds,
                      margin=float(config.margin)
