@@ -111,12 +111,14 @@ def test_geofence_breach_is_refused_and_nothing_outside_is_sent(tmp_path):
                 link.fly(far)
             # Past the action check, the worker checks every setpoint: a go-to 10 m east is
             # cut at the fence and held there.
-            here = link.position()[1]
+            t_sent, here = link.position()
             link.send_stream(GoTo(here, np.array([10.0, here[1], 3.0]), 0.0, 1.0))
-            t_end = time.monotonic() + 2.0  # 7 m at 1 m/s vehicle time = 1.4 s wall at 5x
-            while time.monotonic() < t_end:
+            # Wait for the event in the vehicle's time: the fence is under 3 m away at 1 m/s,
+            # so the go-to meets it within 3 vehicle s; 10 s leaves its ramp-up a margin.
+            while not any(e[0] == "fence_refused" for e in link.events):
                 link.poll(0.05)
-            assert any(e[0] == "fence_refused" for e in link.events)
+                assert link.position()[0] < t_sent + 10.0, "the go-to never met the fence"
+                assert link.link_state == "ok", "the vehicle went silent"  # no hang on it
             link.land()
         finally:
             link.close()
@@ -174,12 +176,13 @@ def test_signed_link_ignores_an_unsigned_vehicle(tmp_path):
     key = tmp_path / "key.bin"
     key.write_bytes(bytes(range(32)))
     with _sitl(tmp_path) as (spec, _):
-        t0 = time.monotonic()
         link = None
-        with pytest.raises(LinkError, match="no heartbeat"):
+        # It gives up after its own link_timeout (the message names it), not at a wall-clock
+        # bound of this test's.
+        with pytest.raises(LinkError, match=r"no heartbeat from .* within 1\.5 s"):
             link = MavlinkLink(spec, (-5.0, 5.0, -5.0, 5.0), MavlinkConfig(link_timeout=1.5),
                                signing_key=key.read_bytes())
-        assert link is None and time.monotonic() - t0 < 8  # 1.5 s + spawn start-up
+        assert link is None
 
 
 def test_time_limit_holds_and_stops_cleanly(tmp_path, capsys):

@@ -3,7 +3,6 @@
 import multiprocessing
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -148,17 +147,13 @@ def test_a_crashed_flight_still_leaves_a_complete_recording(tmp_path):
                           text=True, timeout=60, check=False,
                           cwd=Path(__file__).resolve().parents[1])
     assert done.returncode == 1, done.stderr
-    # The recorder's process outlives the crash to finish the file (it shares the captured
-    # stderr, so run() has waited for it; the loop is a margin).
-    deadline = time.monotonic() + 30
-    while not recording_complete(path) and time.monotonic() < deadline:
-        time.sleep(0.2)
+    # The recorder's process outlives the crash to finish the file; it shares the captured
+    # stderr, so run() returned only once it had exited: the event, the file then complete.
     assert recording_complete(path)
     assert read_entities(path)["/plots/reward"]["steps"] == {s: 1 for s in range(1, 6)}
 
 
 def test_a_recorder_that_cannot_start_is_a_one_line_error():
-    t0 = time.monotonic()
     rec = FlightRecorder(VizConfig("connect", url="not-a-url"))
     with pytest.raises(RecorderError, match="cannot start the rerun recording") as info:
         rec.scalars(1, {"reward": 1.0})
@@ -166,7 +161,6 @@ def test_a_recorder_that_cannot_start_is_a_one_line_error():
     assert "\n" not in str(info.value)
     assert not rec.enabled
     rec.close()  # nothing left to finish
-    assert time.monotonic() - t0 < 30
 
 
 def test_an_unwritable_recording_path_is_an_error_at_once(tmp_path):
