@@ -44,7 +44,6 @@ from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
 from flight.lifeline import die_with_parent, sigint_ignored, started_from_main_thread
 from flight.limits import MAX_RETRIES, MAX_WORKERS
-from flight.reaper import ENV as REAPER_ENV
 from flight.reaper import Reaper
 
 EXECUTORS = ("local", "ray")
@@ -194,12 +193,11 @@ class LocalExecutor:
         self._pool: ProcessPoolExecutor | None = None
         self._broken = False  # a worker died: the pool fails every job, make a new one
         self._workers: set = set()  # the pool's worker processes (multiprocessing.Process)
-        self._saved_env: dict[str, str | None] = {}
+        self._env = contextlib.ExitStack()
 
     def __enter__(self) -> LocalExecutor:
         # Spawned workers inherit the environment at start: one BLAS thread each.
-        self._saved_env = {k: os.environ.get(k) for k in THREAD_ENV}
-        os.environ.update(THREAD_ENV)
+        self._env.enter_context(_environ(THREAD_ENV))
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -208,11 +206,7 @@ class LocalExecutor:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
-        for k, v in self._saved_env.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        self._env.close()
 
     def _live_pool(self) -> ProcessPoolExecutor:
         if self._pool is not None and self._broken:
@@ -294,7 +288,7 @@ class RayExecutor:
         self._remote: Any = None
         self._started = False
         self._refs: list[Any] = []
-        self._reaper: Reaper | None = None
+        self._reaper: contextlib.ExitStack | None = None
 
     def __enter__(self) -> RayExecutor:
         try:
@@ -337,20 +331,11 @@ class RayExecutor:
         if self.address is not None:
             self._ray.init(address=self.address, **kwargs)
             return
-        reaper = Reaper().__enter__()
-        saved = os.environ.get(REAPER_ENV)
-        os.environ.update(reaper.mark)  # Ray's processes inherit it as they start
-        try:
-            self._ray.init(**kwargs)
-        except BaseException:
-            reaper.__exit__(None, None, None)
-            raise
-        finally:
-            if saved is None:
-                os.environ.pop(REAPER_ENV, None)
-            else:
-                os.environ[REAPER_ENV] = saved
-        self._reaper = reaper
+        with contextlib.ExitStack() as armed:  # disarmed again if ray.init fails
+            reaper = armed.enter_context(Reaper())
+            with _environ(reaper.mark):  # Ray's processes inherit it as they start
+                self._ray.init(**kwargs)
+            self._reaper = armed.pop_all()  # Ray is up: __exit__ disarms it once Ray is down
 
     def __exit__(self, *exc: Any) -> None:
         self.cancel()
@@ -358,7 +343,7 @@ class RayExecutor:
             self._ray.shutdown()
             self._started = False
         if self._reaper is not None:
-            self._reaper.__exit__(None, None, None)  # Ray is down: disarm it
+            self._reaper.close()  # Ray is down: disarm it
             self._reaper = None
 
     def submit(self, task: Task) -> Any:
@@ -463,3 +448,18 @@ def run_tasks(options: RunOptions, tasks: Sequence[Task],
             executor.cancel()
             raise
     return results
+
+
+@contextlib.contextmanager
+def _environ(values: dict[str, str]):
+    """os.environ with `values` set for the block, then as it was."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
