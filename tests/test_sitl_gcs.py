@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-import time
 
 import numpy as np
 import pytest
@@ -29,6 +28,11 @@ NAN = math.nan
 MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED
 MAV_RESULT_UNSUPPORTED = M.MAV_RESULT_UNSUPPORTED
 SET_INTERVAL, GET_INTERVAL = M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_GET_MESSAGE_INTERVAL
+# Waits are bounded in the vehicle's time (time_boot_ms, on the 25 Hz position stream), so a
+# loaded machine only makes them longer; 1 Hz wall-time messages (SYS_STATUS,
+# EXTENDED_SYS_STATE) come every 5 s of it at --speed 5, so 15 s sees at least two.
+WITHIN_S = 15.0
+SILENT_S = 60.0  # no message at all for this long: the vehicle died (a hang guard only)
 
 
 @pytest.fixture(scope="module")
@@ -54,27 +58,40 @@ def gcs():
             conn.close()
 
 
-def _command(conn, command: int, *params: float, reply: str | None = None, timeout=30.0):
-    """Send COMMAND_LONG; return (ACK result, the reply message of type `reply` or None).
-    timeout: a hang guard for a dead vehicle (it answers in milliseconds when idle)."""
+def _recv(conn, mtype: str, within_s: float = WITHIN_S, where=lambda m: True,
+          after_ms: int = -1):
+    """The next `mtype` message for which where(m) holds (and, if it has a time_boot_ms,
+    stamped after after_ms), or None once within_s s of the vehicle's time have passed."""
+    start = None
+    while True:
+        m = conn.recv_match(blocking=True, timeout=SILENT_S)
+        assert m is not None, "the vehicle went silent"
+        stamp = getattr(m, "time_boot_ms", None)
+        if m.get_type() == mtype and where(m) and (stamp is None or stamp > after_ms):
+            return m
+        if stamp is not None:
+            start = stamp if start is None else start
+            if stamp - start > within_s * 1000:
+                return None
+
+
+def _command(conn, command: int, *params: float, reply: str | None = None):
+    """Send COMMAND_LONG; return (ACK result, the reply message of type `reply` or None)."""
     p = (list(params) + [0.0] * 7)[:7]
     conn.mav.command_long_send(1, 1, command, 0, *p)
-    ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=timeout,
-                          condition=f"COMMAND_ACK.command=={command}")
+    ack = _recv(conn, "COMMAND_ACK", where=lambda m: m.command == command)
     assert ack is not None, f"no COMMAND_ACK for command {command}"
     msg = None
     if reply is not None and ack.result == MAV_RESULT_ACCEPTED:
-        msg = conn.recv_match(type=reply, blocking=True, timeout=timeout)
+        msg = _recv(conn, reply)
     return ack.result, msg
 
 
 def _params(conn, n: int) -> dict[str, tuple[float, int, int]]:
+    """The next n PARAM_VALUEs by name (fewer if WITHIN_S s of vehicle time pass first)."""
     out = {}
-    deadline = time.monotonic() + 5
-    while len(out) < n and time.monotonic() < deadline:
-        m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
-        if m is not None:
-            out[m.param_id] = (m.param_value, m.param_index, m.param_count)
+    while len(out) < n and (m := _recv(conn, "PARAM_VALUE")) is not None:
+        out[m.param_id] = (m.param_value, m.param_index, m.param_count)
     return out
 
 
@@ -93,7 +110,7 @@ def test_autopilot_version_on_request(gcs):
 
 
 def test_sys_status_says_what_mavsdk_health_needs(gcs):
-    m = gcs.recv_match(type="SYS_STATUS", blocking=True, timeout=5.0)
+    m = _recv(gcs, "SYS_STATUS")
     assert m is not None
     # MAVSDK (telemetry_impl.cpp): present and healthy gyro, accelerometer, a vision position
     # for is_local_position_ok, PREARM_CHECK healthy for is_armable; no GPS, no magnetometer.
@@ -109,14 +126,12 @@ def test_command_int_is_answered(gcs):
     gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_DO_REPOSITION, 0, 0, -1,
                              M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, NAN, 470000000,
                              80000000, 500.0)
-    ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5.0,
-                         condition=f"COMMAND_ACK.command=={M.MAV_CMD_DO_REPOSITION}")
+    ack = _recv(gcs, "COMMAND_ACK", where=lambda m: m.command == M.MAV_CMD_DO_REPOSITION)
     # PX4's Commander: a switch to Hold at a global point, which needs a global position.
     assert ack is not None and ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
     gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_REQUEST_MESSAGE, 0, 0,
                              M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
-    ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5.0,
-                         condition=f"COMMAND_ACK.command=={M.MAV_CMD_REQUEST_MESSAGE}")
+    ack = _recv(gcs, "COMMAND_ACK", where=lambda m: m.command == M.MAV_CMD_REQUEST_MESSAGE)
     assert ack is not None and ack.result == MAV_RESULT_ACCEPTED
 
 
@@ -155,24 +170,21 @@ def test_parameter_list_read_and_set(gcs):
 
 def test_mission_download_finds_no_mission_and_uploads_are_refused(gcs):
     gcs.mav.mission_request_list_send(1, 1, 0)
-    count = gcs.recv_match(type="MISSION_COUNT", blocking=True, timeout=3.0)
+    count = _recv(gcs, "MISSION_COUNT")
     assert count is not None and count.count == 0
     gcs.mav.mission_count_send(1, 1, 3, 0)  # an upload of 3 items
-    ack = gcs.recv_match(type="MISSION_ACK", blocking=True, timeout=3.0)
+    ack = _recv(gcs, "MISSION_ACK")
     assert ack is not None and ack.type == M.MAV_MISSION_UNSUPPORTED
     gcs.mav.mission_clear_all_send(1, 1, 0)
-    ack = gcs.recv_match(type="MISSION_ACK", blocking=True, timeout=3.0)
+    ack = _recv(gcs, "MISSION_ACK")
     assert ack is not None and ack.type == M.MAV_MISSION_ACCEPTED
 
 
 def _boot_ms_gaps(conn, mtype: str, n: int) -> list[int]:
     """Gaps (ms of sim time) between the next n+1 messages of type mtype."""
     stamps = []
-    deadline = time.monotonic() + 10
-    while len(stamps) <= n and time.monotonic() < deadline:
-        m = conn.recv_match(type=mtype, blocking=True, timeout=1.0)
-        if m is not None:
-            stamps.append(m.time_boot_ms)
+    while len(stamps) <= n and (m := _recv(conn, mtype)) is not None:
+        stamps.append(m.time_boot_ms)
     return list(np.diff(stamps))
 
 
@@ -182,26 +194,28 @@ def test_message_intervals_are_set_read_and_restored(gcs):
     assert _command(gcs, SET_INTERVAL, 32, 200_000)[0] == MAV_RESULT_ACCEPTED  # 5 Hz
     _, reply = _command(gcs, GET_INTERVAL, 32, reply="MESSAGE_INTERVAL")
     assert reply.message_id == 32 and reply.interval_us == 200_000
-    gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)  # the switch-over
+    _recv(gcs, "LOCAL_POSITION_NED")  # the switch-over
     assert set(_boot_ms_gaps(gcs, "LOCAL_POSITION_NED", 5)) == {200}
     # 50 ms on the 20 ms tick: every 2 or 3 ticks, keeping the average.
     assert _command(gcs, SET_INTERVAL, 132, 50_000)[0] == MAV_RESULT_ACCEPTED
     gaps = _boot_ms_gaps(gcs, "DISTANCE_SENSOR", 21)[1:]
     assert set(gaps) <= {40, 60} and np.mean(gaps) == pytest.approx(50, abs=2)
     assert _command(gcs, SET_INTERVAL, 30, -1)[0] == MAV_RESULT_ACCEPTED  # ATTITUDE off
-    gcs.recv_match(type="ATTITUDE", blocking=True, timeout=0.2)  # one may be on its way
-    assert gcs.recv_match(type="ATTITUDE", blocking=True, timeout=1.0) is None
+    # None stamped after the next position (ones sent before the change may be on their
+    # way) within 5 s of the vehicle's time: 125 at the default 25 Hz.
+    now_ms = _recv(gcs, "LOCAL_POSITION_NED").time_boot_ms
+    assert _recv(gcs, "ATTITUDE", within_s=5.0, after_ms=now_ms) is None
     assert _command(gcs, GET_INTERVAL, 30, reply="MESSAGE_INTERVAL")[1].interval_us == -1
     for msg_id in (30, 32, 132):  # defaults back, for the tests that follow
         assert _command(gcs, SET_INTERVAL, msg_id, 0)[0] == MAV_RESULT_ACCEPTED
-    gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
+    _recv(gcs, "LOCAL_POSITION_NED")
     assert set(_boot_ms_gaps(gcs, "LOCAL_POSITION_NED", 10)) == {40}
     no_stream = M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
     assert _command(gcs, GET_INTERVAL, no_stream, reply="MESSAGE_INTERVAL")[1].interval_us == 0
 
 
 def _landed_state(conn) -> int:
-    m = conn.recv_match(type="EXTENDED_SYS_STATE", blocking=True, timeout=3.0)
+    m = _recv(conn, "EXTENDED_SYS_STATE")
     assert m is not None, "no EXTENDED_SYS_STATE"
     return m.landed_state
 
@@ -228,7 +242,7 @@ def test_takeoff_to_the_parameter_altitude_then_land(gcs):
     # The climb is 1 m/s of sim time: 1.5 s, 38 positions at 25 Hz; 1000 is 40 s.
     z = None
     for _ in range(1000):
-        pos = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
+        pos = _recv(gcs, "LOCAL_POSITION_NED")
         z = None if pos is None else -pos.z
         if z is not None and z > 1.4 and abs(pos.vz) < 0.05:
             break
