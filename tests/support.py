@@ -9,7 +9,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -165,16 +165,28 @@ def csv_rows(path: Path) -> int:
         return 0
 
 
-def sigkill_when_logged(argv: list[str], log: Path, rows: int,
-                        guard_s: float | None = None) -> None:
-    """Run `bopomdp ARGV` in a child and SIGKILL it once `log` holds `rows` data rows (the
-    event: the logged row; guard_s, if given, fails a child that never gets there, against
-    a hang only). Fails unless the child died of the SIGKILL, not of finishing first."""
+def json_lines(path: Path) -> int:
+    """The finished records of a JSON-lines log (its complete lines; 0 while it does not
+    exist)."""
+    try:
+        return path.read_bytes().count(b"\n")
+    except FileNotFoundError:
+        return 0
+
+
+def sigkill_when_logged(argv: list[str], log: Path, rows: int, guard_s: float | None = None,
+                        count: Callable[[Path], int] = csv_rows) -> None:
+    """Run `bopomdp ARGV` in a child and SIGKILL it once `log` holds `rows` records by
+    `count` (CSV data rows unless told; the event: the logged record; guard_s, if given,
+    fails a child that never gets there, against a hang only). Fails unless the child died
+    of the SIGKILL, not of finishing first. The child has a session of its own, and whatever
+    of it is left after the kill (an experiment's pool workers) is killed with it."""
     proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *argv], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
     deadline = None if guard_s is None else time.monotonic() + guard_s
     try:
-        while csv_rows(log) < rows:
+        while count(log) < rows:
             assert proc.poll() is None, proc.stderr.read().decode()
             assert deadline is None or time.monotonic() < deadline, f"{log} never got {rows} rows"
             time.sleep(0.005)
@@ -184,4 +196,7 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int,
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL  # killed, not finished

@@ -4,11 +4,6 @@ failing runs are retried, then reported; sweeps expand into cells; bad input is 
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,6 +12,7 @@ from flight.cli import main
 from flight.experiments.config import SweepSpec
 from flight.experiments.executors import FAIL_ENV
 from flight.experiments.results import RESULTS_FILE, ResultsLog
+from tests.support import json_lines, sigkill_when_logged
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_DEPENDENT = ("wall_time_s", "workers", "executor")
@@ -50,27 +46,8 @@ KILL_TOTAL = 3 * 6
 
 def test_sigkilled_driver_resumes_to_the_uninterrupted_files(tmp_path):
     killed = tmp_path / "killed"
-    # A new session, so the orphaned pool workers can be reaped by process group below.
-    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *KILL_ARGS, "--workers", "1",
-                             "--quiet", "--out", str(killed)], start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    log = killed / RESULTS_FILE
-    deadline = time.monotonic() + 120  # generous: other test suites may share the 2 cores
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            if log.exists() and log.read_text().count("\n") >= 3:
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, proc.stderr.read().decode()  # still running: kill it
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        try:  # the pool workers the killed driver left behind
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        proc.stderr.close()
-    assert proc.returncode == -signal.SIGKILL
+    sigkill_when_logged([*KILL_ARGS, "--workers", "1", "--quiet", "--out", str(killed)],
+                        killed / RESULTS_FILE, 3, count=json_lines)
     done_before = len(_records(killed))
     assert 3 <= done_before < KILL_TOTAL
     assert not (killed / "summary.json").exists()
