@@ -24,6 +24,11 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    iterations and bopomdp-continuous at 60, 75, 90 and 180 on the wider set, as multiples of
    bopomdp's time at 300 on the five, each pose planned by each in turn (the equal-time
    counts of the wider sets' experiments come from here).
+6. The continuous turn over +-90 degrees seeded with the five only (discrete_turn_deg 60,
+   max_turn_deg 90), depth 4: bopomdp-continuous at 115, 130, 150 and 165 iterations, and
+   at 75 seeded with the seven (section 5's count) for reference, as multiples of
+   bopomdp's time at 300 on the five, each pose planned by each in turn (the equal-time
+   count of its experiments comes from here).
 
 Run one section alone: bench_action_bo.py 5.
 """
@@ -205,8 +210,37 @@ def wider_turns() -> None:
                   + " / ".join(f"{x:.2f}x" for x in r[len(discrete):]))
 
 
+def seeded_with_five() -> None:
+    from planner.planners import PlannerConfig, make_planner
+
+    counts = (115, 130, 150, 165)
+    print(f"6. depth 4, the continuous turn over +-90 degrees seeded with the five: "
+          f"bopomdp-continuous at {' / '.join(map(str, counts))} iterations (and at 75 "
+          f"seeded with the seven), median time as a multiple of bopomdp's at 300 on the five")
+    for n in (50, 200, 400):
+        gp, five, poses = mission_belief(n, np.random.default_rng(n))
+        widest = float(np.radians(90.0))
+        seeded = ActionSet(turns=five.turns, bounds=five.bounds, margin=five.margin,
+                           turn_span=(-widest, widest))
+        seven = ActionSet(turns=turns_up_to(90.0), bounds=five.bounds, margin=five.margin)
+        poses = _poses(five, poses)
+        runs = ([("bopomdp", 300, five)] + [("bopomdp-continuous", it, seeded) for it in counts]
+                + [("bopomdp-continuous", 75, seven)])
+        planners = [make_planner(name, PlannerConfig(depth=4, iterations=it),
+                                 np.random.default_rng(1), actions)
+                    for name, it, actions in runs]
+        for p in planners:
+            p.decide(gp, poses[0])  # warm-up
+        t = np.median([[p.decide(gp, q).planning_time_s for p in planners] for q in poses],
+                      axis=0)
+        r = t[1:] / t[0]
+        print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; seeded with the five "
+              + " / ".join(f"{x:.2f}x" for x in r[:-1]) + f"; seeded with the seven "
+              f"{r[-1]:.2f}x")
+
+
 SECTIONS = {"1": acquisition, "2": widening, "3": equal_time, "4": proposal_share,
-            "5": wider_turns}
+            "5": wider_turns, "6": seeded_with_five}
 
 if __name__ == "__main__":
     for key in sys.argv[1:] or SECTIONS:

@@ -41,8 +41,10 @@ def load(run: Path, planner: str):
 
 def _settings(mission: dict) -> str:
     """The settings that may differ between paired runs (earlier runs flew 60 degrees)."""
+    seeds = mission.get("discrete_turn_deg")
     return (f"{mission.get('iterations')} iterations, widest turn "
-            f"{mission.get('max_turn_deg', 60.0):g} degrees")
+            f"{mission.get('max_turn_deg', 60.0):g} degrees"
+            + ("" if seeds is None else f", discrete set to {seeds:g}"))
 
 
 def main(argv: list[str]) -> None:

@@ -137,6 +137,10 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help=f"the widest turn of an action: the discrete set's 30 degree steps "
                         f"and the continuous turn reach it (default {M.max_turn_deg:g}: the "
                         f"paper's five)")
+    p.add_argument("--discrete-turn-deg", type=float, default=None, metavar="DEG",
+                   help="the widest turn of the discrete set alone, at most --max-turn-deg: "
+                        "the continuous planners seed each node with it and widen over the "
+                        "whole --max-turn-deg (default: --max-turn-deg)")
     p.add_argument("--refit-every", type=int, default=None, metavar="N",
                    help=f"refit a learned belief every N steps (default {M.refit_every})")
     p.add_argument("--config", default=None, metavar="TOML",

@@ -12,7 +12,8 @@ rotated and translated, which keeps the tree search cheap.
 The same construction at any turn between the sharpest two (`ActionSet.action_at`) is the
 continuous action space that planner/bo_mcts.py searches; the five shapes are its points
 at 0, +-30 and +-60 degrees, and `ActionSet.offers` applies the same bounds rule to it.
-`turns_up_to` widens the set (and so the continuous space) past +-60 degrees.
+`turns_up_to` widens the set (and so the continuous space) past +-60 degrees; `turn_span`
+widens the continuous space alone (a continuous tree seeded with the five over +-90).
 """
 
 from __future__ import annotations
@@ -193,6 +194,9 @@ class ActionSet:
     turns: heading change of each shape, rad (left positive).
     bounds: (x_min, x_max, y_min, y_max) of the mapped area, or None for no limit.
     margin: how far inside the bounds every sample point and end point must stay, metres.
+    turn_span: (low, high) heading changes, rad, the continuous space spans (turn_bounds),
+        holding every discrete turn and within +-MAX_TURN_DEG; None: the discrete turns'
+        own span (the default, and every seeded result before this field).
     """
 
     length: float = 1.0
@@ -200,6 +204,7 @@ class ActionSet:
     turns: tuple[float, ...] = (-np.pi / 3, -np.pi / 6, 0.0, np.pi / 6, np.pi / 3)
     bounds: tuple[float, float, float, float] | None = None
     margin: float = 0.0
+    turn_span: tuple[float, float] | None = None
     _shapes: list = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -212,6 +217,13 @@ class ActionSet:
         if not all(abs(t) <= np.radians(MAX_TURN_DEG) + 1e-12 for t in self.turns):
             raise ValueError(f"every turn must be within +-{MAX_TURN_DEG:g} degrees, got "
                              f"{np.degrees(self.turns).round(1).tolist()}")
+        if self.turn_span is not None:
+            lo, hi = self.turn_span
+            widest = np.radians(MAX_TURN_DEG) + 1e-12
+            if not (-widest <= lo <= min(self.turns) and max(self.turns) <= hi <= widest):
+                raise ValueError(f"the turn span must hold every discrete turn and stay "
+                                 f"within +-{MAX_TURN_DEG:g} degrees, got "
+                                 f"{np.degrees(self.turn_span).round(1).tolist()}")
         if self.bounds is not None:
             x0, x1, y0, y1 = self.bounds
             if not (x1 - x0 > 2 * self.margin and y1 - y0 > 2 * self.margin):
@@ -269,12 +281,14 @@ class ActionSet:
     # --- the continuous action space: one shape per turn in turn_bounds -----------------
     @property
     def turn_bounds(self) -> tuple[float, float]:
-        """The interval of heading changes (rad) the continuous space spans: that of the
-        discrete turns (+-60 degrees by default), where every shape follows its circular
+        """The interval of heading changes (rad) the continuous space spans: turn_span, or
+        that of the discrete turns (+-60 degrees by default), where every shape follows its circular
         arc (the Hermite curvature stays within 0.5 % of turn / length at 60 degrees, 2.0 %
         at 90, 5.9 % at 120; it reaches 20 % at the turn-back's 171 degrees) and the twin
         flies it at the cruise speed up to 1.59 m/s at 90 degrees
         (vehicle.reference.cornering_speed)."""
+        if self.turn_span is not None:
+            return float(self.turn_span[0]), float(self.turn_span[1])
         return float(min(self.turns)), float(max(self.turns))
 
     def action_at(self, pose: Pose, turn: float) -> Action:

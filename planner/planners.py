@@ -216,7 +216,8 @@ class ContinuousMyopicPlanner(MyopicPlanner):
         lo, hi = actions.turn_bounds
         turns = sorted(actions.turns)
         i = turns.index(offered[best].turn)
-        cell = (turns[max(i - 1, 0)], turns[min(i + 1, len(turns) - 1)])
+        # Between the best one's neighbours; past the widest seed, out to the span's end.
+        cell = (turns[i - 1] if i > 0 else lo, turns[i + 1] if i + 1 < len(turns) else hi)
         found: dict[float, Action] = {}
 
         def negative_reward(turn: float) -> float:

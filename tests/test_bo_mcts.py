@@ -21,6 +21,10 @@ LO, HI = ACTIONS.turn_bounds
 # The set widened to +-120 degrees (nine discrete turns; the mission's max_turn_deg).
 WIDE = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING,
                  turns=turns_up_to(120.0))
+# The continuous turn over +-90 degrees seeded with the five (the mission's
+# discrete_turn_deg 60 under max_turn_deg 90).
+SEEDED = ActionSet(bounds=(-AREA, AREA, -AREA, AREA), margin=TURN_BACK_SWING,
+                   turn_span=(-np.pi / 2, np.pi / 2))
 
 
 def belief(n=60, seed=0):
@@ -44,7 +48,8 @@ _reachable_near_wall = st.tuples(st.floats(_EDGE - 1.5, _EDGE), st.floats(-_EDGE
                                  st.floats(-np.pi, np.pi), st.integers(0, 3))
 
 
-@pytest.mark.parametrize("actions", [ACTIONS, WIDE], ids=["60 degrees", "120 degrees"])
+@pytest.mark.parametrize("actions", [ACTIONS, WIDE, SEEDED],
+                         ids=["60 degrees", "120 degrees", "90 degrees seeded with the five"])
 @settings(max_examples=20, deadline=None)
 @given(_reachable_near_wall, st.integers(0, 2**16))
 def test_every_action_the_tree_tries_keeps_the_constraints(actions, args, seed):
@@ -83,6 +88,30 @@ def test_widening_adds_turns_between_the_five_and_never_repeats_one():
     assert set(ACTIONS.turns) <= set(turns)  # seeded with the discrete set
     assert len(set(np.round(turns, 9))) == len(turns)
     assert all(LO <= t <= HI for t in turns)
+
+
+def test_a_tree_seeded_with_the_five_proposes_turns_past_them_within_the_span():
+    # The span (+-90) is wider than the seeds (the five): each node's first children are
+    # the five, in the tree's random order, and the widening proposes past +-60 (the
+    # acquisition's sd is largest farthest from the seeds) but never past +-90.
+    gp = belief()
+    pose = Pose(0.0, 0.0, 0.3)
+    assert SEEDED.turns == ACTIONS.turns and SEEDED.turn_bounds == (-np.pi / 2, np.pi / 2)
+    result = BOMCTS(3, 300, settings=ActionBO(widen_k=3.0)).search(
+        Lookahead(gp, 5.0), pose, SEEDED, np.random.default_rng(0))
+    nodes = [n for c in result.children for n in _walk(c)]
+    seeded = [n for n in [Node((), pose, 0, None, children=list(result.children)), *nodes]
+              if len(n.children) >= len(SEEDED.actions(n.pose))]
+    assert len(seeded) > 1
+    for node in seeded:
+        first = [c.action.turn for c in node.children[:len(SEEDED.actions(node.pose))]]
+        assert sorted(first) == sorted(a.turn for a in SEEDED.actions(node.pose))
+    turns = np.array([c.action.turn for n in seeded for c in n.children
+                      if c.action.name != "turn-back"])
+    assert np.any(np.abs(turns) > np.pi / 3 + 1e-9)
+    assert np.all(np.abs(turns) <= np.pi / 2)
+    with pytest.raises(ValueError, match="turn span"):
+        ActionSet(turn_span=(-np.pi / 2, np.pi / 6))  # leaves out the +60 seed
 
 
 def test_widening_at_the_root_alone_leaves_deeper_nodes_to_the_offered_actions():
@@ -266,3 +295,50 @@ def test_the_mission_widens_the_turns_to_max_turn_deg(tmp_path):
     heading = np.loadtxt(out / "steps.csv", delimiter=",", skiprows=1, usecols=7)
     turns = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(heading)))))
     assert np.all((turns <= 90 + 1e-6) | np.isclose(turns, 171, atol=1e-6))
+
+
+def test_the_mission_seeds_the_continuous_turn_with_discrete_turn_deg(tmp_path, capsys):
+    import json
+
+    from flight.cli import main
+    from flight.config import ConfigError
+    from flight.mission.build import make_action_set
+    from flight.mission.config import MissionConfig
+    from twin.models.terrain_gen import two_pits
+
+    terrain = two_pits(np.random.default_rng(0))
+    five = make_action_set(MissionConfig(), terrain)
+    seeded = make_action_set(MissionConfig(max_turn_deg=90, discrete_turn_deg=60), terrain)
+    # The paper's five, the very floats, as seeds; the continuous turn spans +-90.
+    assert seeded.turns == five.turns and five.turn_span is None
+    assert seeded.turn_bounds == (-float(np.radians(90.0)), float(np.radians(90.0)))
+    # Equal to max_turn_deg it changes nothing (the same action set as without it).
+    assert make_action_set(MissionConfig(max_turn_deg=90, discrete_turn_deg=90),
+                           terrain) == make_action_set(MissionConfig(max_turn_deg=90), terrain)
+    with pytest.raises(ConfigError, match="discrete_turn_deg 90 must be at most max_turn_deg 60"):
+        MissionConfig(discrete_turn_deg=90)
+    # Seeded flights repeat bit for bit, and every step turns within +-90 (or turns back).
+    flights = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert main(["fly", "--link", "kinematic", "--planner", "bopomdp-continuous",
+                     "--max-turn-deg", "90", "--discrete-turn-deg", "60", "--steps", "6",
+                     "--depth", "2", "--quiet", "--rerun", "off",
+                     "--out", str(out)]) == 0
+        flights.append((out / "steps.csv").read_text().splitlines())
+    config = json.loads((tmp_path / "a" / "run.json").read_text())["config"]
+    assert (config["max_turn_deg"], config["discrete_turn_deg"]) == (90.0, 60.0)
+    columns = flights[0][0].split(",")
+    keep = [i for i, c in enumerate(columns) if "time" not in c]  # wall times differ
+    assert [[r.split(",")[i] for i in keep] for r in flights[0]] == \
+        [[r.split(",")[i] for i in keep] for r in flights[1]]
+    heading = np.loadtxt(tmp_path / "a" / "steps.csv", delimiter=",", skiprows=1, usecols=7)
+    turns = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(heading)))))
+    assert np.all((turns <= 90 + 1e-6) | np.isclose(turns, 171, atol=1e-6))
+    # A bad value is one line and exit 2.
+    capsys.readouterr()
+    assert main(["fly", "--link", "kinematic", "--discrete-turn-deg", "0", "--steps", "1",
+                 "--quiet", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bopomdp: error:") and "discrete_turn_deg" in err
+    assert err.count("\n") == 1

@@ -55,6 +55,9 @@ BAD_VALUES = {
     "speed": st.floats(max_value=0.0499),  # 1e-6 m/s once grew to 7.8 GB and died
     "max_turn_deg": st.one_of(st.floats(max_value=0.0), st.floats(min_value=150.001),
                               st.text(max_size=5)),
+    # Past the default max_turn_deg (60) too: the discrete set cannot outreach the span.
+    "discrete_turn_deg": st.one_of(st.floats(max_value=0.0), st.floats(60.001, 150.0),
+                                   st.text(max_size=5)),
     "unknown_key": st.integers(),
 }
 

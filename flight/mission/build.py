@@ -96,14 +96,22 @@ def build_planner(config: MissionConfig, rng: np.random.Generator):
 
 
 def make_action_set(config: MissionConfig, terrain: Terrain) -> ActionSet:
-    """The paper's five splines (or the set widened to max_turn_deg), kept `margin` metres
+    """The paper's five splines (or the set widened to max_turn_deg, or to
+    discrete_turn_deg with the continuous turn spanning max_turn_deg), kept `margin` metres
     inside the terrain plus TURN_BACK_SWING action lengths, the most a turn-back swings out
     from any pose the actions can reach (tests: test_a_long_random_walk_never_leaves_the_area,
     for the five and the wider sets), so no sample leaves the area."""
+    discrete = config.discrete_turn_deg
+    span = None
+    if discrete is not None and discrete < config.max_turn_deg:
+        widest = float(np.radians(config.max_turn_deg))
+        span = (-widest, widest)
+    else:
+        discrete = config.max_turn_deg
     return ActionSet(length=float(config.action_length), samples=int(config.reward_points),
-                     turns=turns_up_to(config.max_turn_deg), bounds=terrain.bounds,
+                     turns=turns_up_to(discrete), bounds=terrain.bounds,
                      margin=float(config.margin)
-                     + TURN_BACK_SWING * float(config.action_length))
+                     + TURN_BACK_SWING * float(config.action_length), turn_span=span)
 
 
 def check_altitude(config: MissionConfig, terrain: Terrain) -> None:

@@ -67,7 +67,7 @@ MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
 LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
                   "belief", "samples_per_action", "reward_points", "range_rate_hz",
-                  "max_turn_deg")
+                  "max_turn_deg", "discrete_turn_deg")
 MAX_TURN = Rule(f"a number of degrees in (0, {MAX_TURN_DEG:g}]",
                 lambda v: is_number(v) and 0 < v <= MAX_TURN_DEG, float)
 
@@ -98,6 +98,11 @@ class MissionConfig:
         is the multiples of 30 degrees within +-max_turn_deg and +-max_turn_deg itself
         (60: the paper's five; 90: seven), and the continuous planners' turn spans it
         (planner.actions.turns_up_to).
+    discrete_turn_deg: the widest turn of the discrete set alone, degrees (in (0,
+        max_turn_deg]), or None for max_turn_deg (the default): the continuous planners
+        seed each node with this set's turns and widen by BO over the whole
+        +-max_turn_deg; the discrete planners fly this set (max_turn_deg 90 with 60: a
+        continuous tree seeded with the paper's five that proposes the wider turns itself).
     margin: how far inside the terrain's edges samples must stay, metres (>= 0).
     kappa: exploration-exploitation weight of Eq. traj_val_belief (>= 0).
     depth: MCTS look-ahead in actions (> 0; the paper: 3).
@@ -144,6 +149,7 @@ class MissionConfig:
     samples_per_action: int = setting(8, integer(1, high=MAX_SAMPLES))
     range_rate_hz: float = setting(20.0, number(0, strict=True))
     max_turn_deg: float = setting(60.0, MAX_TURN)
+    discrete_turn_deg: float | None = setting(None, optional(MAX_TURN))
     margin: float = setting(0.1, number(0))
     kappa: float = setting(10.0, number(0))
     depth: int = setting(3, integer(1, high=MAX_DEPTH))
@@ -173,6 +179,9 @@ class MissionConfig:
         object.__setattr__(self, "terrain_size", parse_terrain_size(self.terrain_size))
         validate(self)
         self._check_limits()
+        if self.discrete_turn_deg is not None and self.discrete_turn_deg > self.max_turn_deg:
+            raise ConfigError(f"discrete_turn_deg {self.discrete_turn_deg:g} must be at most "
+                              f"max_turn_deg {self.max_turn_deg:g}")
         if self.hyper == "learned":
             for key, median in (("variance_bounds", self.kernel_variance),
                                 ("lengthscale_bounds", self.lengthscale),
