@@ -25,7 +25,7 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    bopomdp's time at 300 on the five, each pose planned by each in turn (the equal-time
    counts of the wider sets' experiments come from here).
 6. The continuous turn over +-90 degrees seeded with the five only (discrete_turn_deg 60,
-   max_turn_deg 90), depth 4: bopomdp-continuous at 115, 130, 150 and 165 iterations, and
+   max_turn_deg 90), depth 4: bopomdp-continuous at 130, 150, 165 and 180 iterations, and
    at 75 seeded with the seven (section 5's count) for reference, as multiples of
    bopomdp's time at 300 on the five, each pose planned by each in turn (the equal-time
    count of its experiments comes from here).
@@ -213,7 +213,7 @@ def wider_turns() -> None:
 def seeded_with_five() -> None:
     from planner.planners import PlannerConfig, make_planner
 
-    counts = (115, 130, 150, 165)
+    counts = (130, 150, 165, 180)
     print(f"6. depth 4, the continuous turn over +-90 degrees seeded with the five: "
           f"bopomdp-continuous at {' / '.join(map(str, counts))} iterations (and at 75 "
           f"seeded with the seven), median time as a multiple of bopomdp's at 300 on the five")
