@@ -211,14 +211,15 @@ def test_a_cornered_node_still_widens_inside_its_narrow_offer():
     assert all(ACTIONS.offers(c.action) for c in result.children)
 
 
+@pytest.mark.parametrize("actions", [ACTIONS, SEEDED], ids=["60 degrees", "90 seeded"])
 @pytest.mark.parametrize("name", ["bopomdp-continuous", "sbo-continuous", "myopic-continuous"])
 @pytest.mark.parametrize("fantasy", ["mean", "sample"])
-def test_continuous_planners_repeat_bit_for_bit(name, fantasy):
+def test_continuous_planners_repeat_bit_for_bit(name, fantasy, actions):
     gp = belief()
     cfg = PlannerConfig(iterations=150, fantasy=fantasy)
     runs = []
     for _ in range(2):
-        planner = make_planner(name, cfg, np.random.default_rng(3), ACTIONS)
+        planner = make_planner(name, cfg, np.random.default_rng(3), actions)
         pose, out = Pose(3.0, 3.5, 0.5), []
         for _ in range(4):  # four steps, towards the corner: the turn-back rule too
             d = planner.decide(gp, pose)
@@ -228,24 +229,30 @@ def test_continuous_planners_repeat_bit_for_bit(name, fantasy):
     assert runs[0] == runs[1]
 
 
-def test_continuous_myopic_is_no_worse_than_the_five_and_finds_the_grid_optimum():
+@pytest.mark.parametrize("actions", [ACTIONS, SEEDED], ids=["60 degrees", "90 seeded"])
+def test_continuous_myopic_is_no_worse_than_the_five_and_finds_the_grid_optimum(actions):
     gp = belief(seed=4)
+    lo, hi = actions.turn_bounds
+    turns = []
     for pose in (Pose(-1.0, 2.0, -0.7), Pose(1.5, -0.5, 2.2), Pose(0.0, 0.0, 0.0)):
         d = make_planner("myopic-continuous", PlannerConfig(), np.random.default_rng(0),
-                         ACTIONS).decide(gp, pose)
+                         actions).decide(gp, pose)
         five = make_planner("myopic", PlannerConfig(), np.random.default_rng(0),
-                            ACTIONS).decide(gp, pose)
+                            actions).decide(gp, pose)
         # Its value is Eq. traj_val_belief on the GP itself (the oracle the myopic test uses).
         chosen = trajectory_reward(gp.posterior(d.action.points), 5.0)
         assert chosen == pytest.approx(max(d.values), rel=1e-10)
         assert chosen >= max(five.values) - 1e-12
         # Against a 0.1 degree grid between the best seed's neighbours (the reward's best
         # mode lies there unless two modes sit in different cells: not on these poses).
-        grid = [ACTIONS.action_at(pose, t) for t in np.linspace(LO, HI, 1201)]
+        grid = [actions.action_at(pose, t) for t in np.linspace(lo, hi, 1201)]
         best = max(trajectory_reward(gp.posterior(a.points), 5.0) for a in grid
-                   if ACTIONS.offers(a))
+                   if actions.offers(a))
         # Brent to xatol 1e-4 rad vs a 1.7e-3 rad grid: within 1e-4 of the reward.
         assert chosen >= best - 1e-4 * abs(best)
+        turns.append(d.action.turn)
+    # Seeded with the five over +-90, the search goes past the widest seed (on two poses).
+    assert (max(np.abs(turns)) > np.pi / 3) == (hi > np.pi / 3)
 
 
 def test_continuous_planners_come_after_the_papers():
