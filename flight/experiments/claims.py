@@ -73,7 +73,7 @@ def evaluate_claims(results: Sequence) -> dict[str, Any]:
         return [[get(by[p][t]) for t in trials] for p in planners]
 
     def reward(r) -> float:
-        return float(r.accumulated[-1])
+        return r.final_reward
 
     def metric(name):
         return lambda r: r.metrics[name]

@@ -4,7 +4,8 @@ every column and key is in docs/formats.md.
 - trials.csv: one row per planner, trial and step: the pose after the step, its reward and
   the accumulated reward;
 - trial_metrics.csv: one row per planner and trial: its final RMSE, WRMSE, MNLL, the
-  prior's RMSE, the final accumulated reward and whether it sampled both pits;
+  prior's RMSE, the final accumulated reward, whether it sampled both pits, its status and
+  the readings its defence rejected (a twin trial's; flight.experiments.trial);
 - summary.json (flight.experiments.stats); table1.md: Table I with our numbers beside the
   paper's; accumulated_reward.png: Figure accRewExp, the mean accumulated reward per step
   with 95 % bands;
@@ -26,6 +27,7 @@ import numpy as np
 from flight.experiments.config import ExperimentConfig, SweepSpec
 from flight.experiments.stats import METRICS, summarise
 from flight.experiments.trial import TrialResult
+from flight.mission.defence import REASONS
 from flight.output.durable import write_atomic, write_json
 
 # Table I of the paper (RMSE, WRMSE, MNLL), in the paper's own (unstated) height units.
@@ -40,7 +42,8 @@ DISPLAY_NAMES = {"random": "Random", "explorer": "Myopic explorer", "sbo": "SBO"
 TRIAL_COLUMNS = ("planner", "trial", "step", "x", "y", "heading", "reward",
                  "accumulated_reward")
 TRIAL_METRIC_COLUMNS = ("planner", "trial", "steps", "rmse", "wrmse", "mnll", "prior_rmse",
-                        "flat_rmse", "accumulated_reward", "both_pits", "band_fraction")
+                        "flat_rmse", "accumulated_reward", "both_pits", "band_fraction",
+                        "status", *(f"rejected_{r}" for r in REASONS))
 SWEEP_METRICS = ("rmse", "wrmse", "mnll", "accumulated_reward")
 
 
@@ -97,13 +100,15 @@ def trials_csv(results: Sequence[TrialResult]) -> str:
 
 def trial_metrics_csv(results: Sequence[TrialResult]) -> str:
     """trial_metrics.csv (TRIAL_METRIC_COLUMNS; metres, nats; both_pits 0/1, empty when the
-    terrain has no pits to find)."""
+    terrain has no pits to find; rejected_* empty for a trial flown without the defence)."""
     rows = [[r.planner, r.trial, len(r.rewards), repr(r.metrics["rmse"]),
              repr(r.metrics["wrmse"]), repr(r.metrics["mnll"]), repr(r.metrics["prior_rmse"]),
              repr(r.metrics.get("flat_rmse", float("nan"))),
              repr(float(r.accumulated[-1])) if len(r.accumulated) else "",
              "" if r.both_pits is None else int(r.both_pits),
-             "" if r.band_fraction is None else repr(r.band_fraction)] for r in results]
+             "" if r.band_fraction is None else repr(r.band_fraction), r.status,
+             *(("",) * len(REASONS) if r.rejected is None
+               else (r.rejected.get(k, 0) for k in REASONS))] for r in results]
     return _csv(rows, TRIAL_METRIC_COLUMNS)
 
 
@@ -140,9 +145,15 @@ def plot_accumulated_reward(path: Path, config: ExperimentConfig,
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for name in config.planners:
-        acc = np.array([r.accumulated for r in results if r.planner == name])
-        if acc.size == 0:  # every trial of this planner failed
+        runs = [r for r in results if r.planner == name]
+        longest = max((len(r.accumulated) for r in runs), default=0)
+        if longest == 0:  # every trial of this planner failed
             continue
+        # A trial that landed early (failed safe) gains nothing more: its curve stays at its
+        # final accumulated reward, the one the tables give it.
+        acc = np.array([np.concatenate([r.accumulated, np.full(longest - len(r.accumulated),
+                                                               r.final_reward)])
+                        for r in runs])
         steps = np.arange(1, acc.shape[1] + 1)
         mean = acc.mean(axis=0)
         ax.plot(steps, mean, label=display_name(name))

@@ -26,8 +26,8 @@ def to_record(job: Job, result: TrialResult) -> dict[str, Any]:
             "attempts": job.attempt, "path": result.path.tolist(),
             "rewards": result.rewards.tolist(), "accumulated": result.accumulated.tolist(),
             "metrics": result.metrics, "both_pits": result.both_pits,
-            "band_fraction": result.band_fraction,
-            "planning_time_s": result.planning_time_s.tolist()}
+            "band_fraction": result.band_fraction, "status": result.status,
+            "rejected": result.rejected, "planning_time_s": result.planning_time_s.tolist()}
 
 
 def failure_record(job: Job, error: str) -> dict[str, Any]:
@@ -61,6 +61,12 @@ def check_record(rec: Any) -> None:
                          "is not numbers") from None
     if path.ndim != 2 or path.shape[1] != 3 or steps != {len(path) - 1} or not metrics:
         raise ValueError(f"'path' {path.shape} and the per-step lists disagree")
+    if not isinstance(rec.get("status", ""), str):
+        raise ValueError("'status' is not a text")
+    rejected = rec.get("rejected")
+    if rejected is not None and not (isinstance(rejected, dict) and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in rejected.values())):
+        raise ValueError("'rejected' is not a mapping of counts")
 
 
 def from_record(rec: dict[str, Any]) -> TrialResult:
@@ -70,7 +76,8 @@ def from_record(rec: dict[str, Any]) -> TrialResult:
                        np.asarray(rec["accumulated"], dtype=float),
                        {k: float(v) for k, v in rec["metrics"].items()}, rec["both_pits"],
                        np.asarray(rec["planning_time_s"], dtype=float), None,
-                       rec.get("band_fraction"))
+                       rec.get("band_fraction"), rec.get("status", "completed"),
+                       rec.get("rejected"))
 
 
 class ResultsLog:

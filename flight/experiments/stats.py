@@ -4,6 +4,7 @@ summary.json document they make (its keys are in docs/formats.md)."""
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
@@ -12,6 +13,7 @@ import numpy as np
 from flight.experiments.claims import evaluate_claims, rmse_ratio
 from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, build_terrain, pit_centres, pit_radius
+from flight.mission.defence import REASONS
 from flight.output.durable import jsonable
 
 METRICS = ("rmse", "wrmse", "mnll")
@@ -38,7 +40,7 @@ def paired_comparison(a: Sequence[TrialResult], b: Sequence[TrialResult]) -> dic
     by_trial = {r.trial: r for r in b}
     pairs = [(r, by_trial[r.trial]) for r in a if r.trial in by_trial]
     out: dict[str, Any] = {"n": len(pairs)}
-    getters = {"accumulated_reward": lambda r: float(r.accumulated[-1]),
+    getters = {"accumulated_reward": lambda r: r.final_reward,
                **{m: (lambda r, m=m: r.metrics[m]) for m in METRICS}}
     for key, get in getters.items():
         d = np.array([get(x) - get(y) for x, y in pairs])
@@ -72,13 +74,17 @@ def summarise(config: ExperimentConfig, results: Sequence[TrialResult],
     for name in config.planners:
         rs = [r for r in results if r.planner == name]
         entry = {m: _mean_ci95_or_none([r.metrics[m] for r in rs]) for m in METRICS}
-        entry["accumulated_reward"] = _mean_ci95_or_none([r.accumulated[-1] for r in rs])
+        entry["accumulated_reward"] = _mean_ci95_or_none([r.final_reward for r in rs])
         pits = [r.both_pits for r in rs if r.both_pits is not None]
         entry["both_pits_share"] = float(np.mean(pits)) if pits else None
         bands = [r.band_fraction for r in rs if r.band_fraction is not None]
         entry["band_fraction"] = _mean_ci95_or_none(bands)
         entry["trials"] = len(rs)
         entry["failed"] = sum(1 for f in failures if f["planner"] == name)
+        entry["statuses"] = dict(sorted(Counter(r.status for r in rs).items()))
+        screened = [r.rejected for r in rs if r.rejected is not None]
+        entry["rejected"] = (None if not screened else
+                             {k: sum(x.get(k, 0) for x in screened) for k in REASONS})
         planners[name] = entry
     doc: dict[str, Any] = {"planners": planners, "claims": evaluate_claims(results),
                            "rmse_ratio_random_bopomdp": rmse_ratio(results)}

@@ -1,5 +1,6 @@
 """One (planner, trial) of an experiment, flown on the kinematic link (the paper's section
-"Simulated experiments"), and the pits it found.
+"Simulated experiments") or the twin (the product's mission, defended as `bopomdp fly`'s:
+`trial_defence`), and the pits it found.
 
 A trial is a pure function of its arguments (apart from the planning wall time): trial i
 starts from a pose drawn from a stream seeded by (seed, trial) only, the same for every
@@ -18,6 +19,7 @@ from flight.experiments.config import ExperimentConfig
 from flight.links.kinematic import KinematicLink
 from flight.mission.build import build_planner, make_learner, mission_terrain
 from flight.mission.config import MissionConfig
+from flight.mission.defence import DefenceConfig
 from flight.mission.loop import MissionResult, run_mission
 from flight.mission.streams import learning_stream, mission_streams, planner_index
 from twin.models.terrain_gen import Terrain
@@ -35,6 +37,11 @@ class TrialResult:
         results log (which does not store them).
     band_fraction: the share of the trial's readings taken in the terrain's high-gradient
         band (`in_band`), for Figure compTraj's claim; None when read from an older log.
+    status: the mission's (MissionResult.status): "completed", or "failed_safe" when the
+        defence's pose hold ran out and the flight landed early (or a failsafe's kind); a
+        trial that stopped early keeps the map it had (its metrics) and its shorter path.
+    rejected: readings the defence kept out of the belief, by reason (defence.REASONS);
+        None for a trial flown without the defence (the kinematic point robot).
     """
 
     planner: str
@@ -47,6 +54,14 @@ class TrialResult:
     planning_time_s: np.ndarray
     samples_xy: np.ndarray | None
     band_fraction: float | None = None
+    status: str = "completed"
+    rejected: dict[str, int] | None = None
+
+    @property
+    def final_reward(self) -> float:
+        """The accumulated reward after the last step flown (0 for a trial that flew none:
+        one that failed safe before its first step)."""
+        return float(self.accumulated[-1]) if len(self.accumulated) else 0.0
 
 
 # The high-gradient band: where the true slope is at least this share of the steepest slope
@@ -128,11 +143,23 @@ def pit_radius(config: ExperimentConfig, terrain: Terrain) -> float:
     return config.pit_radius if config.pit_radius is not None else 0.1 * min(terrain.size)
 
 
+def trial_defence(link_kind: str) -> DefenceConfig | None:
+    """The mission defence (flight.mission.defence) a trial on `link_kind` flies with.
+
+    The twin flies `bopomdp fly`'s mission, defence included (its readings screened, its
+    pose held until usable), so that an experiment's twin tables are of the mission users
+    fly. The kinematic point robot flies without it: it is the paper's simulated experiment
+    (Table I), whose readings are taken at the exact pose with Gaussian noise, nothing a
+    defence is for, and its figures stay those of the paper's setting.
+    """
+    return None if link_kind == "kinematic" else DefenceConfig()
+
+
 def fly_trial(mission: MissionConfig, planner: str, trial: int,
               link_kind: str = "kinematic") -> tuple[MissionResult, Terrain]:
     """Fly one (planner, trial) of `mission` on the link `link_kind` ("kinematic" or
-    "twin") with the trial's streams; the mission's result (its final belief included) and
-    the terrain it flew."""
+    "twin") with the trial's streams and its defence (`trial_defence`); the mission's
+    result (its final belief included) and the terrain it flew."""
     mission = replace(mission, planner=planner)
     terrain = build_terrain(mission)
     index = planner_index(planner)
@@ -145,6 +172,7 @@ def fly_trial(mission: MissionConfig, planner: str, trial: int,
         link = KinematicLink(terrain, mission.noise_std, sensor_rng, speed=mission.speed,
                              samples_per_action=mission.samples_per_action)
     result = run_mission(mission, link, build_planner(mission, planner_rng), terrain, start_rng,
+                         defence=trial_defence(link_kind),
                          learner=make_learner(mission, learning_stream(mission.seed, trial,
                                                                        index)))
     link.close()
@@ -153,7 +181,9 @@ def fly_trial(mission: MissionConfig, planner: str, trial: int,
 
 def run_trial(config: ExperimentConfig, planner: str, trial: int) -> TrialResult:
     """Fly one (planner, trial) on the experiment's link (kinematic or twin); a pure
-    function of its arguments (apart from planning_time_s)."""
+    function of its arguments (apart from planning_time_s). A trial that fails safe is a
+    result like any other (its status says so), not an error: flying it again would fail
+    the same way, and its map is what the mission delivered."""
     result, terrain = fly_trial(config.mission, planner, trial, config.link)
     both = None
     if terrain.name == "two_pits":
@@ -161,4 +191,5 @@ def run_trial(config: ExperimentConfig, planner: str, trial: int) -> TrialResult
                                 pit_radius(config, terrain))
     return TrialResult(planner, trial, result.path, result.rewards, result.accumulated,
                        result.metrics, both, result.planning_time_s, result.samples_xy,
-                       band_fraction(config.mission, result.samples_xy))
+                       band_fraction(config.mission, result.samples_xy), result.status,
+                       result.rejected if trial_defence(config.link) is not None else None)
