@@ -5,7 +5,7 @@ held-out-style flights against a flat plane at the true mean height).
 
 Flies `bopomdp fly`'s defaults (the twin, BO-POMDP, kappa 10, the learned belief) as
 `bopomdp experiment --link twin` does (flight.experiments.trial.fly_trial: the same
-streams per trial, no defence), over
+streams per trial, `bopomdp fly`'s defence), over
 examples/heldout.npy (20 x 20 m) by default, and prints per trial:
   learned/flat   the final map's RMSE over the flat plane's (the target: < 1 at 20 steps,
                  <= 0.85 at 60);

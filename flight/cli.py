@@ -207,8 +207,9 @@ def _experiment_parser(sub) -> None:
                      help=f"comma-separated, from {', '.join(PLANNERS)} (default "
                           f"{','.join(DEFAULT_PLANNERS)})")
     exp.add_argument("--link", choices=EXPERIMENT_LINKS, default=None,
-                     help="what every trial flies: kinematic (the paper's point robot) or "
-                          "twin (the MuJoCo twin, far slower) (default kinematic)")
+                     help="what every trial flies: kinematic (the paper's point robot, "
+                          "undefended) or twin (the MuJoCo twin, far slower, flying `bopomdp "
+                          "fly`'s mission with its defence) (default kinematic)")
     exp.add_argument("--trials", type=int, default=None,
                      help=f"trials per planner (default {DEFAULT_TRIALS})")
     exp.add_argument("--sigma", choices=SIGMA_READINGS, default=None,
