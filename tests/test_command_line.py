@@ -280,12 +280,15 @@ def test_trial_metrics_are_one_row_per_trial_not_repeated_per_step(tmp_path):
     metrics = (out / "trial_metrics.csv").read_text().splitlines()
     assert metrics[0].split(",") == ["planner", "trial", "steps", "rmse", "wrmse", "mnll",
                                      "prior_rmse", "flat_rmse", "accumulated_reward",
-                                     "both_pits", "band_fraction"]
+                                     "both_pits", "band_fraction", "status",
+                                     "rejected_invalid", "rejected_pose", "rejected_stuck",
+                                     "rejected_gate"]
     assert len(metrics) == 1 + 2 * 2
     last_step = {tuple(r.split(",")[:2]): r.split(",")[7] for r in steps[1:]}
     for row in metrics[1:]:
         cells = row.split(",")
         assert cells[8] == last_step[(cells[0], cells[1])]  # the final accumulated reward
+        assert cells[11:] == ["completed", "", "", "", ""]  # the point robot: no defence
     summary = json.loads((out / "summary.json").read_text())
     rmse = [float(r.split(",")[3]) for r in metrics[1:] if r.startswith("myopic,")]
     assert summary["planners"]["myopic"]["rmse"]["mean"] == pytest.approx(sum(rmse) / 2,
