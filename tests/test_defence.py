@@ -48,6 +48,23 @@ def test_gate_rejects_outliers_only_where_the_belief_is_confident():
     assert out.counts()["gate"] == 1
 
 
+def test_a_belief_of_small_signal_variance_is_not_confident_where_it_has_no_readings():
+    # A learned belief on gentle ground: signal std 0.15 m, under confident_std 0.3 m, so
+    # its std is under 0.3 m everywhere; readings only around the origin. 1 m above it is
+    # off by 6 predictive std near the readings (gated) and 3 m away, where no reading
+    # has shrunk its variance (a step it has not crossed yet), too: that one must enter.
+    rng = np.random.default_rng(2)
+    gp = GaussianProcess(RBF(variance=0.15**2, lengthscale=1.0), noise_var=NOISE_VAR)
+    gp.add(rng.uniform(-0.5, 0.5, size=(100, 2)), 0.02 * rng.standard_normal(100))
+    s = _samples([[0.1, 0.0], [3.0, 0.0]], [1.0, 1.0])
+    assert float(np.sqrt(gp.posterior(s.xy, grad=False).var[1])) < 0.3  # "confident" by std
+    out = screen(gp, s, DefenceConfig(), NOISE_VAR)
+    assert list(out.reason) == ["gate", ""]
+    # The share is what decides: with 1 (any variance counts) the far reading is gated too.
+    assert list(screen(gp, s, DefenceConfig(confident_share=1.0), NOISE_VAR).reason) == [
+        "gate", "gate"]
+
+
 def test_pose_stuck_and_invalid_reasons():
     gp = _belief(np.random.default_rng(1))
     s = _samples([[0.0, 0.0]] * 4, [1.0, 1.0, np.nan, 1.0], range_m=[2.0, 2.0, np.nan, 2.5],

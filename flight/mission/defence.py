@@ -9,8 +9,9 @@ A reading is rejected (logged, counted, never added to the belief) when, in this
   stuck    its range is exactly the previous reading's: a noisy sensor never repeats a
            float, a frozen driver does (with a noise-free sensor over flat ground this would
            reject good readings; no real sensor is noise-free);
-  gate     the belief is confident there (posterior std < `confident_std`) and the reading
-           disagrees with it beyond the Mahalanobis gate:
+  gate     the belief is confident there (posterior std < `confident_std`, and readings
+           have shrunk its variance below `confident_share` of its prior variance) and the
+           reading disagrees with it beyond the Mahalanobis gate:
            |z - mu| / sqrt(var + noise_var) > gate (a 1-D chi test on the predictive
            distribution of a new observation, GPML Eq. 2.23-2.24 plus the noise).
 Before planning each step, `wait_for_pose` hovers in `hold_step` slices while the link's
@@ -25,23 +26,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flight.config import number, setting, validate
+from flight.config import Rule, is_number, number, setting, validate
 from flight.links.protocol import RangeSamples
 from planner.gp import GaussianProcess
 
 REASONS = ("invalid", "pose", "stuck", "gate")
+SHARE = Rule("a number in (0, 1]", lambda v: is_number(v) and 0 < v <= 1, float)
 
 
 @dataclass(frozen=True)
 class DefenceConfig:
     """gate: Mahalanobis gate, in predictive standard deviations (> 0; 4 keeps a good
     Gaussian reading with probability 1 - 6e-5). confident_std: the gate applies only where
-    the belief's posterior std is below this, m (> 0). max_pose_std: readings (and flying)
-    need a position std at most this, m (> 0). hold_step: hover slice while waiting for
-    the pose, s (> 0). max_hold: longest wait before failing safe, s (>= 0)."""
+    the belief's posterior std is below this, m (> 0). confident_share: ... and where the
+    readings have brought its variance below this share of its prior variance (in (0, 1];
+    0.25: its std halved). Without it a learned belief whose signal std is itself under
+    confident_std (0.15 m is common on gentle ground) is "confident" on ground it has never
+    seen, and refuses every reading beyond a step it has not crossed yet. max_pose_std:
+    readings (and flying) need a position std at most this, m (> 0). hold_step: hover slice
+    while waiting for the pose, s (> 0). max_hold: longest wait before failing safe, s
+    (>= 0)."""
 
     gate: float = setting(4.0, number(0, strict=True))
     confident_std: float = setting(0.3, number(0, strict=True))
+    confident_share: float = setting(0.25, SHARE)
     max_pose_std: float = setting(0.1, number(0, strict=True))
     hold_step: float = setting(0.5, number(0, strict=True))
     max_hold: float = setting(8.0, number(0))
@@ -90,7 +98,8 @@ def screen(belief: GaussianProcess, samples: RangeSamples, config: DefenceConfig
     if len(todo) and belief.n:
         post = belief.posterior(samples.xy[todo], grad=False)
         var = np.asarray(post.var, dtype=float)
-        confident = np.sqrt(np.maximum(var, 0.0)) < config.confident_std
+        confident = ((np.sqrt(np.maximum(var, 0.0)) < config.confident_std)
+                     & (var < config.confident_share * belief.kernel.diag(samples.xy[todo])))
         # Eq. above: |z - mu| / sqrt(var + noise) > gate, only where the belief is confident.
         score = np.abs(samples.z[todo] - post.mean) / np.sqrt(var + noise_var)
         reason[todo[confident & (score > config.gate)]] = "gate"
