@@ -72,15 +72,20 @@ def integer(low: int, what: str | None = None, high: int | None = None) -> Rule:
     return Rule(what, lambda v: is_int(v) and v >= low and (high is None or v <= high), int)
 
 
-def number(low: float | None = None, strict: bool = False, what: str | None = None) -> Rule:
-    """A finite number, >= low (> low when strict), converted to float."""
+def number(low: float | None = None, strict: bool = False, what: str | None = None,
+           high: float | None = None) -> Rule:
+    """A finite number, >= low (> low when strict) and <= high (a limit of flight.limits,
+    named in the refusal), converted to float."""
     if what is None:
         what = ("a finite number" if low is None
                 else "a positive number" if (low == 0 and strict)
                 else "a non-negative number" if low == 0
                 else f"a number {'>' if strict else '>='} {low:g}")
-    return Rule(what, lambda v: is_number(v) and (low is None or (v > low if strict
-                                                                  else v >= low)), float)
+        if high is not None:
+            what += f", at most {high:g} (flight.limits)"
+    return Rule(what, lambda v: (is_number(v) and (low is None or (v > low if strict
+                                                                   else v >= low))
+                                 and (high is None or v <= high)), float)
 
 
 def one_of(names: Callable[[], Any] | tuple, kind: str | None = None) -> Rule:

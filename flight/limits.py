@@ -11,7 +11,7 @@ of steps) and far below what would exhaust a laptop.
 
 from __future__ import annotations
 
-from twin.models.terrain_gen import MAX_TERRAIN_NODES
+from twin.models.terrain_gen import MAX_TERRAIN_HEIGHT_M, MAX_TERRAIN_NODES
 
 # The exact GP (belief "exact" or "local") holds an n x n factor for n readings (steps x
 # readings an action: the kinematic link's samples_per_action, the twin's range_rate_hz x an
@@ -33,6 +33,19 @@ MAX_ACTION_S = 600.0
 MAX_TRIALS = 10_000  # trials (or campaign seeds) per planner: one job each, held in memory
 MAX_WORKERS = 256  # worker processes of an experiment or campaign
 MAX_RETRIES = 100  # further attempts of a failing run
+# Magnitudes: a length in metres (altitude, prior mean, kernel length-scale, noise, margin,
+# action length; a terrain's heights, checked in twin.models.terrain_gen, which may not import
+# flight) within 1,000 km and a variance
+# (m^2) within its square, so that squared lengths, slopes and GP variances stay far inside
+# double precision (noise_std = 1e200 once overflowed in its square: a traceback; a height
+# map of -1e308 m or kappa = 1e308 gave RuntimeWarnings and infinite rewards). A kernel
+# length-scale of at least a micrometre: distances are divided by it.
+MAX_LENGTH_M = MAX_TERRAIN_HEIGHT_M
+MAX_VARIANCE_M2 = MAX_LENGTH_M**2
+MIN_LENGTHSCALE_M = 1e-6
+# Kappa weighs sigma against the slope in Eq. traj_val_belief; the paper's are 1 to 10, and
+# past 1e6 the slope term is below a millionth of the reward (pure exploration) anyway.
+MAX_KAPPA = 1e6
 
 LIMITS = (
     ("readings a flight (steps x readings an action), exact belief", MAX_READINGS),
@@ -44,6 +57,8 @@ LIMITS = (
     ("seconds an action (action_length / speed)", MAX_ACTION_S),
     ("terrain nodes (area / resolution^2, height maps, meshes)", MAX_TERRAIN_NODES),
     ("trials or seeds", MAX_TRIALS), ("workers", MAX_WORKERS), ("retries", MAX_RETRIES),
+    ("lengths and heights (m)", MAX_LENGTH_M), ("variances (m^2)", MAX_VARIANCE_M2),
+    ("kappa", MAX_KAPPA),
 )
 
 

@@ -25,12 +25,13 @@ SETTINGS = settings(max_examples=25, deadline=None,
 FLY = ["fly", "--link", "kinematic", "--steps", "1", "--quiet", "--rerun", "off"]
 
 
-def _refused(capsys, argv) -> None:
+def _refused(capsys, argv) -> str:
     capsys.readouterr()
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("bopomdp: error: ") and err.count("\n") == 1, err
     assert "Traceback" not in err
+    return err
 
 
 def _not_float(s: str) -> bool:
@@ -256,3 +257,34 @@ def test_a_mesh_with_a_nan_vertex_is_refused(tmp_path, capsys):
 
 def test_a_sitl_start_off_the_map_is_refused(capsys):
     _refused(capsys, ["sitl", "--terrain", "hills", "--start", "500,500", "--duration", "1"])
+
+
+# --- absurd magnitudes ----------------------------------------------------------------------------
+@pytest.mark.parametrize("line", [
+    "noise_std = 1e200",  # its square overflowed: an OverflowError traceback
+    "kappa = 1e308", "kernel_variance = 1e308", "lengthscale = 1e308", "lengthscale = 1e-308",
+    "noise_var = 1e308", "prior_mean = -1e308", "altitude = 1e308", "margin = 1e308",
+    "variance_bounds = [1e-308, 1e308]", "lengthscale_bounds = [1e-308, 1e308]",
+])
+def test_a_magnitude_past_its_limit_is_one_line(tmp_path, capsys, line):
+    # With fixed hyper-parameters nothing else bounds them: these flew with RuntimeWarnings
+    # and infinite rewards, or died in a traceback (flight.limits: lengths, variances, kappa).
+    (tmp_path / "m.toml").write_text(line + "\n")
+    err = _refused(capsys, [*FLY, "--hyper", "fixed", "--config", str(tmp_path / "m.toml"),
+                            "--out", str(tmp_path / "o")])
+    assert "(flight.limits)" in err and line.split()[0] in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_terrain_heights_past_their_limit_are_one_line(tmp_path, capsys):
+    path = tmp_path / "deep.npy"
+    np.save(path, np.full((5, 5), -1e308))  # a flat map: every check before the GP passed
+    mesh = tmp_path / "tall.obj"
+    mesh.write_text("v 0 0 0\nv 4 0 0\nv 0 4 1e300\nf 1 2 3\n")
+    # (Refused before too, but after the GP's RuntimeWarnings: now named at the terrain.)
+    for argv in (["--terrain", str(path), "--terrain-size", "4x4"],
+                 ["--terrain-scale", "1e308"],  # hills times 1e308 overflowed
+                 ["--terrain", str(mesh)]):
+        assert "(flight.limits)" in _refused(capsys, [*FLY, *argv, "--out",
+                                                       str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()

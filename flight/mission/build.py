@@ -14,7 +14,7 @@ from planner.kernels import make_kernel
 from planner.local import LOCAL_TOL
 from planner.planners import PlannerConfig, make_planner
 from planner.sparse import SparseGP
-from twin.models.terrain_gen import Terrain, make_terrain
+from twin.models.terrain_gen import MAX_TERRAIN_HEIGHT_M, Terrain, make_terrain
 
 # The learned belief's prior widths: the standard deviation of each parameter's log. The
 # signal variance is the least known before flying (a flat floor or metres of relief:
@@ -78,6 +78,11 @@ def mission_terrain(config: MissionConfig) -> Terrain:
     terrain = make_terrain(spec, terrain_stream(seed), config.terrain_size)
     if config.terrain_scale == 1.0:
         return terrain
+    peak = float(np.max(np.abs(terrain.heights)))
+    if peak * config.terrain_scale > MAX_TERRAIN_HEIGHT_M:  # checked before it overflows
+        raise MissionError(f"terrain_scale {config.terrain_scale:g} raises the terrain's "
+                           f"heights to {peak * config.terrain_scale:g} m, past the limit "
+                           f"of {MAX_TERRAIN_HEIGHT_M:g} m (flight.limits)")
     return Terrain(terrain.heights * config.terrain_scale, terrain.x_range, terrain.y_range,
                    terrain.name)
 

@@ -32,11 +32,15 @@ from flight.limits import (
     MAX_DEPTH,
     MAX_GRID,
     MAX_ITERATIONS,
+    MAX_KAPPA,
+    MAX_LENGTH_M,
     MAX_RANGE_RATE_HZ,
     MAX_READINGS,
     MAX_READINGS_SPARSE,
     MAX_SAMPLES,
     MAX_STEPS,
+    MAX_VARIANCE_M2,
+    MIN_LENGTHSCALE_M,
 )
 from planner.actions import MAX_TURN_DEG
 from planner.hyper import MEAN_MODELS
@@ -58,7 +62,17 @@ def parse_terrain_size(value: Any) -> Any:
 
 TERRAIN_SIZE = optional(vector(2, number(0, strict=True), "two positive lengths in metres"))
 START = optional(vector(3, number(), "(x, y, heading)"))
-BOUNDS = vector(2, number(0, strict=True), "two positive numbers (low, high)")
+# Lengths (m) and variances (m^2) within flight.limits: their squares stay finite.
+LENGTH = number(-MAX_LENGTH_M, what=f"a finite number of metres within +-{MAX_LENGTH_M:g} "
+                                    f"(flight.limits)", high=MAX_LENGTH_M)
+POSITIVE_LENGTH = number(0, strict=True, high=MAX_LENGTH_M)
+VARIANCE = number(0, strict=True, high=MAX_VARIANCE_M2)
+LENGTHSCALE = number(MIN_LENGTHSCALE_M, high=MAX_LENGTH_M)
+VARIANCE_BOUNDS = vector(2, VARIANCE, f"two positive numbers (low, high), at most "
+                                      f"{MAX_VARIANCE_M2:g} (flight.limits)")
+LENGTHSCALE_BOUNDS = vector(2, LENGTHSCALE, f"two numbers (low, high) from "
+                                            f"{MIN_LENGTHSCALE_M:g} to {MAX_LENGTH_M:g} m "
+                                            f"(flight.limits)")
 HYPER_MODES = ("fixed", "learned")
 BELIEFS = ("exact", "local", "sparse")
 
@@ -138,31 +152,31 @@ class MissionConfig:
     terrain_size: tuple[float, float] | None = setting(None, TERRAIN_SIZE)
     planner: str = setting("bopomdp", one_of(lambda: PLANNERS, "planner"))
     steps: int = setting(25, integer(1, high=MAX_STEPS))
-    altitude: float = setting(3.0, number())
-    action_length: float = setting(1.0, number(0, strict=True))
+    altitude: float = setting(3.0, LENGTH)
+    action_length: float = setting(1.0, POSITIVE_LENGTH)
     reward_points: int = setting(8, integer(1, high=MAX_SAMPLES))
     samples_per_action: int = setting(8, integer(1, high=MAX_SAMPLES))
     range_rate_hz: float = setting(20.0, number(0, strict=True))
     max_turn_deg: float = setting(60.0, MAX_TURN)
-    margin: float = setting(0.1, number(0))
-    kappa: float = setting(10.0, number(0))
+    margin: float = setting(0.1, number(0, high=MAX_LENGTH_M))
+    kappa: float = setting(10.0, number(0, high=MAX_KAPPA))
     depth: int = setting(3, integer(1, high=MAX_DEPTH))
     iterations: int = setting(300, integer(1, high=MAX_ITERATIONS))
     sigma: str = setting("std", one_of(SIGMA_READINGS))
     reward_units: str = setting("paper", one_of(REWARD_UNITS))
     belief: str = setting("exact", one_of(BELIEFS))
     kernel: str = setting("rbf", one_of(lambda: KERNELS, "kernel"))
-    kernel_variance: float = setting(1.0, number(0, strict=True))
-    lengthscale: float = setting(1.0, number(0, strict=True))
-    noise_std: float = setting(0.05, number(0))
-    noise_var: float | None = setting(None, optional(number(0, strict=True)))
-    prior_mean: float = setting(0.0, number())
+    kernel_variance: float = setting(1.0, VARIANCE)
+    lengthscale: float = setting(1.0, LENGTHSCALE)
+    noise_std: float = setting(0.05, number(0, high=MAX_LENGTH_M))
+    noise_var: float | None = setting(None, optional(VARIANCE))
+    prior_mean: float = setting(0.0, LENGTH)
     hyper: str = setting("learned", one_of(HYPER_MODES))
     mean_model: str = setting("gls", one_of(MEAN_MODELS))
     refit_every: int = setting(5, integer(1))
-    variance_bounds: tuple[float, float] = setting((0.01, 100.0), BOUNDS)
-    lengthscale_bounds: tuple[float, float] = setting((0.2, 10.0), BOUNDS)
-    noise_var_bounds: tuple[float, float] = setting((1e-6, 1.0), BOUNDS)
+    variance_bounds: tuple[float, float] = setting((0.01, 100.0), VARIANCE_BOUNDS)
+    lengthscale_bounds: tuple[float, float] = setting((0.2, 10.0), LENGTHSCALE_BOUNDS)
+    noise_var_bounds: tuple[float, float] = setting((1e-6, 1.0), VARIANCE_BOUNDS)
     terrain_scale: float = setting(1.0, number(0, strict=True))
     speed: float = setting(1.0, number(MIN_SPEED, what=f"a speed of at least {MIN_SPEED} m/s"))
     grid: int = setting(50, integer(2, high=MAX_GRID))

@@ -45,6 +45,11 @@ class Terrain:
             bad = np.argwhere(~np.isfinite(h))[0]
             raise TerrainError(f"terrain {self.name!r}: height at row {bad[0]}, column "
                                f"{bad[1]} is {h[bad[0], bad[1]]}")
+        if np.max(np.abs(h)) > MAX_TERRAIN_HEIGHT_M:
+            bad = np.unravel_index(np.argmax(np.abs(h)), h.shape)
+            raise TerrainError(f"terrain {self.name!r}: height at row {bad[0]}, column "
+                               f"{bad[1]} is {h[bad]:g} m, past the limit of "
+                               f"{MAX_TERRAIN_HEIGHT_M:g} m (flight.limits)")
         for label, (lo, hi) in (("x", self.x_range), ("y", self.y_range)):
             if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
                 raise TerrainError(f"terrain {self.name!r}: bad {label} range ({lo}, {hi})")
@@ -157,6 +162,9 @@ def grid_mesh(xs: np.ndarray, ys: np.ndarray, z: np.ndarray) -> tuple[np.ndarray
 # The most grid nodes a terrain may have: 25 million float64 heights are 200 MB, and the
 # twin's MuJoCo height field and the metrics' grids hold copies; 500 x 500 m at 0.1 m.
 MAX_TERRAIN_NODES = 25_000_000
+# Heights within 1,000 km of zero (flight.limits.MAX_LENGTH_M): squared slopes and the
+# belief's variances of a terrain past it overflow (a -1e308 m height map gave warnings).
+MAX_TERRAIN_HEIGHT_M = 1e6
 
 
 def check_grid_size(nx: int, ny: int, what: str) -> None:
@@ -349,6 +357,9 @@ def from_mesh(path: Path, resolution: float = 0.05) -> Terrain:
         raise TerrainError(f"mesh {path} has no triangles")
     if not np.all(np.isfinite(mesh.vertices)):
         raise TerrainError(f"mesh {path} has vertices that are not finite numbers")
+    if np.max(np.abs(mesh.vertices)) > MAX_TERRAIN_HEIGHT_M:
+        raise TerrainError(f"mesh {path} has a vertex past {MAX_TERRAIN_HEIGHT_M:g} m "
+                           f"from the origin (flight.limits)")
     mesh.process(validate=True)
     if len(mesh.faces) == 0:
         raise TerrainError(f"mesh {path} has no triangles of non-zero area")
