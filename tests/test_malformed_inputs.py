@@ -288,3 +288,19 @@ def test_terrain_heights_past_their_limit_are_one_line(tmp_path, capsys):
         assert "(flight.limits)" in _refused(capsys, [*FLY, *argv, "--out",
                                                        str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("ext", ["npy", "png"])
+def test_a_height_map_past_the_node_limit_is_refused_before_it_is_read(tmp_path, capsys, ext):
+    # 5001 x 5001 nodes (MAX_TERRAIN_NODES is 25 million): the generators' and meshes' grids
+    # were checked, a height map's was read whole (for a .npy, 100 MB here) and flown.
+    from PIL import Image
+
+    path = tmp_path / f"big.{ext}"
+    if ext == "npy":
+        np.save(path, np.zeros((5001, 5001), dtype=np.float32))
+    else:
+        Image.fromarray(np.zeros((5001, 5001), dtype=np.uint8)).save(path)
+    err = _refused(capsys, [*FLY, "--terrain", str(path), "--terrain-size", "400x400",
+                            "--out", str(tmp_path / "o")])
+    assert "5001 x 5001, more than 25,000,000 nodes" in err

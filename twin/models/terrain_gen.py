@@ -308,6 +308,15 @@ def _load_npy(path: Path) -> np.ndarray:
         if fh.read(len(NPY_MAGIC)) != NPY_MAGIC:
             raise TerrainError(f"cannot read height map {path}: not a .npy file (no NumPy "
                                f"header)")
+        try:  # the header's shape, checked before the array is read into memory
+            fh.seek(0)
+            version = np.lib.format.read_magic(fh)
+            read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0)  # 3.0: 2.0's in UTF-8
+            shape = read(fh)[0]
+        except (ValueError, SyntaxError, TypeError, UnicodeDecodeError):
+            shape = ()  # a damaged header: np.load below names it
+    _check_map_size(path, shape)
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as exc:
@@ -315,6 +324,14 @@ def _load_npy(path: Path) -> np.ndarray:
             raise TerrainError(f"cannot read height map {path}: it holds Python objects, "
                                f"not an array of numbers") from None
         raise TerrainError(f"cannot read height map {path}: a damaged .npy file") from None
+
+
+def _check_map_size(path: Path, shape: tuple[int, ...]) -> None:
+    """TerrainError when a height map of `shape` has more than MAX_TERRAIN_NODES values."""
+    if len(shape) >= 2 and int(np.prod(shape, dtype=object)) > MAX_TERRAIN_NODES:
+        dims = " x ".join(str(n) for n in shape)
+        raise TerrainError(f"height map {path} is {dims}, more than {MAX_TERRAIN_NODES:,} "
+                           f"nodes (flight.limits): use a smaller map")
 
 
 def from_height_map(path: Path, size: tuple[float, float]) -> Terrain:
@@ -325,7 +342,10 @@ def from_height_map(path: Path, size: tuple[float, float]) -> Terrain:
             h = _load_npy(path)
         else:
             import matplotlib.image as mpimg
+            from PIL import Image
 
+            with Image.open(path) as header:  # its size, before the pixels are decoded
+                _check_map_size(path, header.size[::-1])
             img = mpimg.imread(path)
             h = img[..., :3].mean(axis=-1) if img.ndim == 3 else img
             # PNG rows run top to bottom; our row 0 is the smallest y.
