@@ -87,3 +87,20 @@ def test_experiment_resume_of_a_held_folder_is_refused(tmp_path, capsys):
     finally:
         proc.kill()
         proc.wait()
+
+
+@pytest.mark.parametrize("command", [
+    ["experiment", "--planners", "random", "--trials", "1", "--steps", "1", "--quiet"],
+    ["faults", "--seeds", "1", "--steps", "1", "--fault", "range-dropout", "--quiet"],
+], ids=["experiment", "faults"])
+def test_a_new_run_into_another_commands_run_folder_is_refused(tmp_path, capsys, command):
+    # An experiment into a finished flight's folder replaced its summary.json (and a
+    # campaign mixed its tables into it), exit 0: the flight's result was lost.
+    flight = tmp_path / "flight"
+    assert main([*FLY, "--steps", "2", "--out", str(flight)]) == 0
+    before = {p.name: p.read_bytes() for p in flight.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert main([*command, "--out", str(flight)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds a `bopomdp fly` run" in err, err
+    assert {p.name: p.read_bytes() for p in flight.iterdir() if p.is_file()} == before

@@ -34,7 +34,7 @@ from flight.experiments.campaign_record import (
 )
 from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.output.durable import disk_full, os_error_text, write_atomic
-from flight.output.run_folder import RunFolder, open_folder
+from flight.output.run_folder import RunFolder, open_folder, refuse_other_runs
 from twin.faults import parse_fault
 
 DEFAULTS = {"seeds": 3, "steps": 8, "iterations": 20, "depth": 2, "clearance": 0.15}
@@ -85,6 +85,7 @@ def open_campaign(args: argparse.Namespace) -> tuple[RunFolder, CampaignSpec, Ou
     spec = campaign_from_args(args)
     folder = open_folder(args.out, "faults")
     out = folder.path
+    refuse_other_runs(folder, "faults")
     if (out / CAMPAIGN_FILE).exists() or (out / OUTCOMES_FILE).exists():
         raise ConfigError(f"{out} already holds a campaign: resume it with --resume {out}, "
                           f"or choose another --out")

@@ -43,7 +43,7 @@ from flight.experiments.trial import TrialResult, build_terrain
 from flight.mission.build import check_altitude
 from flight.output.durable import disk_full, jsonable, os_error_text, write_json
 from flight.output.progress import Progress
-from flight.output.run_folder import RunFolder, open_folder
+from flight.output.run_folder import RunFolder, open_folder, refuse_other_runs
 
 Records = dict[tuple[str, str, int], dict[str, Any]]
 
@@ -141,9 +141,11 @@ def prepare_run(plan: RunPlan, out: str | Path | None, resume: bool) -> RunFolde
         log = ResultsLog(path / RESULTS_FILE)  # its lines checked, a torn last one dropped
         log.close()
         check_results(plan, log, path)
-    elif (path / CONFIG_FILE).exists() or (path / RESULTS_FILE).exists():
-        raise ConfigError(f"{path} already holds a run: resume it with --resume {path}, or "
-                          f"choose another --out")
+    else:
+        refuse_other_runs(folder, "experiment")
+        if (path / CONFIG_FILE).exists() or (path / RESULTS_FILE).exists():
+            raise ConfigError(f"{path} already holds a run: resume it with --resume {path}, "
+                              f"or choose another --out")
     return folder
 
 

@@ -49,6 +49,23 @@ def lock_folder(path: Path) -> bool:
     return made
 
 
+# The files by which each command's run folder is known: a command refuses to start a new
+# run in a folder holding another's (an experiment's summary.json once replaced a flight's).
+RUN_MARKERS = {"fly": ("run.json", "steps.csv", "observations.csv"),
+               "experiment": ("config.json", "results"),
+               "faults": ("campaign.json", "runs.jsonl")}
+
+
+def refuse_other_runs(folder: RunFolder, command: str) -> None:
+    """ConfigError (the folder's lock released) if `folder` holds another command's run."""
+    for other, names in RUN_MARKERS.items():
+        found = [n for n in names if (folder.path / n).exists()]
+        if other != command and found:
+            folder.discard()
+            raise ConfigError(f"{folder.path} holds a `bopomdp {other}` run ({found[0]}): "
+                              f"choose another --out")
+
+
 def release_folder(path: Path) -> None:
     """Drop this process's lock on `path`, if it holds one."""
     fd = _HELD.pop(path.resolve(), None)
