@@ -181,6 +181,23 @@ def test_malformed_resume_logs(tmp_path, capsys, good_run, name, data, how):
     assert err.startswith("bopomdp: error: ") and err.count("\n") == 1
 
 
+@pytest.mark.parametrize("how", ["missing", "empty"])
+def test_a_resume_without_the_readings_of_its_steps_is_refused(tmp_path, capsys, good_run,
+                                                               how):
+    # Resumed, it warned that the replay differed, then rewrote summary.json from a belief
+    # of no readings ("observations": 0): the finished flight's result was replaced.
+    run = tmp_path / "run"
+    shutil.copytree(good_run, run)
+    summary = (run / "summary.json").read_bytes()
+    if how == "missing":
+        (run / "observations.csv").unlink()
+    else:
+        (run / "observations.csv").write_text("")
+    err = _refused(capsys, ["fly", "--resume", str(run), "--quiet", "--rerun", "off"])
+    assert "observations.csv is missing or empty" in err
+    assert (run / "summary.json").read_bytes() == summary
+
+
 @SETTINGS
 @given(text=st.one_of(st.text(max_size=60),
                       st.just('{"config": {"steps": -1}, "link": "twin", "faults": []}'),

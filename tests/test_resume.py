@@ -332,9 +332,10 @@ def test_an_older_steps_log_without_telemetry_resumes_in_its_own_columns(
 def test_the_telemetry_counts_are_summed_from_every_row(tmp_path):
     """load_resume sums steps.csv's telemetry_rejected column over every row (start row
     included): the counts a resumed flight's summary goes on from."""
-    from flight.mission.logs import StepLog
+    from flight.mission.logs import ObservationLog, StepLog
     from planner.actions import Pose
 
+    ObservationLog(tmp_path / "observations.csv").close()  # a flight opens both logs
     log = StepLog(tmp_path / "steps.csv")
     log.write(0, Pose(0.0, 0.0, 0.0), telemetry_rejected={"pose": 2})
     log.write(1, Pose(1.0, 0.0, 0.0), 1.0, 1.0, 0.1, 0, Pose(1.0, 0.0, 0.0), None, None, 0.0,

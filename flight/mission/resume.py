@@ -288,8 +288,12 @@ def load_resume(run_dir: str | Path) -> ResumeState:
     if not run_dir.is_dir():
         raise ResumeError(f"cannot resume: {run_dir} is not a run folder")
     steps = read_steps(run_dir / "steps.csv")
-    _, obs = read_observations(run_dir / "observations.csv")
+    obs_header, obs = read_observations(run_dir / "observations.csv")
     done = len(steps) - 1
+    if done >= 1 and not obs_header:  # both logs are opened before the first step
+        raise ResumeError(f"{run_dir}: steps.csv has {done} finished steps but "
+                          f"observations.csv is missing or empty: their readings are lost, "
+                          f"so the flight cannot be resumed (fly it again into another --out)")
     if not steps and obs:
         raise ResumeError(f"{run_dir}: observations.csv has readings but steps.csv has no "
                           f"start row (step 0)")
