@@ -31,6 +31,9 @@ MAX_GRID = 500  # evaluation grid points a side: the final posterior is grid^2 x
 # action_length m at speed m/s lasts action_length / speed s (more in sharp bends).
 MAX_ACTION_S = 600.0
 MAX_TRIALS = 10_000  # trials (or campaign seeds) per planner: one job each, held in memory
+# Runs (cell x planner x trial) of a sweep: one job each, held in memory; the axes multiply
+# (a 2,400-cell sweep of 10,000 trials asked for 120 million jobs and grew past 3 GB).
+MAX_RUNS = 100_000
 MAX_WORKERS = 256  # worker processes of an experiment or campaign
 MAX_RETRIES = 100  # further attempts of a failing run
 # Magnitudes: a length in metres (altitude, prior mean, kernel length-scale, noise, margin,
@@ -56,7 +59,8 @@ LIMITS = (
     ("iterations", MAX_ITERATIONS), ("grid points a side", MAX_GRID),
     ("seconds an action (action_length / speed)", MAX_ACTION_S),
     ("terrain nodes (area / resolution^2, height maps, meshes)", MAX_TERRAIN_NODES),
-    ("trials or seeds", MAX_TRIALS), ("workers", MAX_WORKERS), ("retries", MAX_RETRIES),
+    ("trials or seeds", MAX_TRIALS), ("runs a sweep (cells x planners x trials)", MAX_RUNS),
+    ("workers", MAX_WORKERS), ("retries", MAX_RETRIES),
     ("lengths and heights (m)", MAX_LENGTH_M), ("variances (m^2)", MAX_VARIANCE_M2),
     ("kappa", MAX_KAPPA),
 )

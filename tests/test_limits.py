@@ -130,3 +130,21 @@ def test_a_terrain_within_the_limits_too_large_for_the_machine_is_one_line(tmp_p
     assert done.returncode == 2, done.stderr
     assert done.stderr == ("bopomdp: error: out of memory (a terrain, an area or a flight "
                            "too large for this machine)\n")
+
+
+def test_a_sweep_past_the_runs_limit_is_one_line(tmp_path, capsys):
+    # 2,400 cells x 5 planners x 10,000 trials: every axis within its own limit, the product
+    # 120 million jobs, which grew past 3 GB in a minute before anything ran.
+    from flight.limits import MAX_RUNS
+
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text('terrains = ["two_pits", "diagonal"]\nkappas = [1, 2, 3, 4, 5, 6, 7, 8, 9, '
+                     '10]\ndepths = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]\nplanners = ["random", '
+                     '"sbo", "myopic", "bopomdp", "explorer"]\nsigmas = ["std", "var"]\n'
+                     'sizes = ["10x10", "11x11", "12x12"]\nhypers = ["fixed", "learned"]\n'
+                     f'trials = {MAX_TRIALS}\n')
+    assert main(["experiment", "--sweep", str(sweep), "--quiet", "--out",
+                 str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"more than the limit of {MAX_RUNS:,}" in err, err
+    assert not (tmp_path / "out").exists()

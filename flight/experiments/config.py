@@ -27,6 +27,7 @@ starts from the same pose in every cell (paired comparisons).
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import re
 from dataclasses import asdict, dataclass, field, fields
@@ -48,7 +49,7 @@ from flight.config import (
     text,
     validate,
 )
-from flight.limits import MAX_DEPTH, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
+from flight.limits import MAX_DEPTH, MAX_RUNS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.mission.config import HYPER_MODES, TERRAIN_SIZE, MissionConfig, parse_terrain_size
 from planner.planners import PLANNERS
 from planner.reward import SIGMA_READINGS
@@ -175,6 +176,15 @@ class SweepSpec:
 
     def __post_init__(self) -> None:
         validate(self)
+        axes = (self.terrains, self.sizes or (None,), self.amplitudes or (None,), self.kappas,
+                self.depths, self.sigmas, self.hypers or (None,))
+        cells = math.prod(len(a) for a in axes)
+        if cells * len(self.planners) * self.trials > MAX_RUNS:  # before any cell is built
+            raise ConfigError(f"the sweep has {cells:,} cells x {len(self.planners)} planners "
+                              f"x {self.trials:,} trials = "
+                              f"{cells * len(self.planners) * self.trials:,} runs, more than "
+                              f"the limit of {MAX_RUNS:,} (flight.limits): split it or "
+                              f"shorten its lists")
         self.cells()  # every cell's MissionConfig and ExperimentConfig validate
 
     @classmethod
