@@ -81,6 +81,24 @@ def test_view_check_lists_the_recording(kinematic_run):
     assert "/world/terrain: 1 rows, static" in done.stdout
 
 
+def test_a_damaged_recording_is_one_line_for_check_and_screenshot(kinematic_run, tmp_path):
+    # --screenshot of random bytes drew rerun's welcome page and exited 0; --check of a
+    # recording cut short printed rerun's own WARN line before the error.
+    garbage = tmp_path / "garbage.rrd"
+    garbage.write_bytes(np.random.default_rng(0).bytes(5000))
+    cut = tmp_path / "cut.rrd"
+    whole = (kinematic_run / "flight.rrd").read_bytes()
+    cut.write_bytes(whole[:2000])  # within its first messages: nothing readable
+    for argv in ([str(garbage), "--screenshot", str(tmp_path / "shot.png")],
+                 [str(cut), "--check"]):
+        done = subprocess.run([sys.executable, "-m", "flight.cli", "view", *argv],
+                              capture_output=True, text=True, check=False, timeout=300)
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.startswith("bopomdp: error: cannot read recording"), done.stderr
+        assert done.stderr.count("\n") == 1, done.stderr
+    assert not (tmp_path / "shot.png").exists()
+
+
 @pytest.mark.parametrize("argv", [["view", "/nonexistent/run"],
                                   ["fly", "--link", "kinematic", "--rerun", "sometimes"],
                                   ["fly", "--link", "kinematic", "--rerun", "connect"],

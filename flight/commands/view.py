@@ -15,17 +15,26 @@ from flight.output.recorder import viewer_executable
 from flight.output.rrd import read_entities, recordings_of
 
 
+def _entities(path: Path) -> dict[str, dict]:
+    """read_entities(path); ConfigError naming the file if rerun cannot read it."""
+    try:
+        return read_entities(path)
+    except Exception as exc:  # rerun's reader raises its own kinds on a damaged file
+        raise ConfigError(f"cannot read recording {path}: {exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     """Open or list; returns the exit status."""
     paths = recordings_of(Path(args.run))
     if not paths:
         raise ConfigError(f"no recording at {args.run} (fly with --rerun file to write one)")
+    # Read back first for a check or a picture: a damaged recording is one line, never a
+    # screenshot of rerun's welcome page with exit 0. (The viewer itself opens what it can
+    # of a recording cut short, which rerun's reader refuses: it is not checked here.)
+    checked = args.check or args.screenshot is not None
+    contents = [_entities(path) for path in paths] if checked else []
     if args.check:
-        for path in paths:
-            try:
-                entities = read_entities(path)
-            except Exception as exc:  # rerun's reader raises its own kinds on a damaged file
-                raise ConfigError(f"cannot read recording {path}: {exc}") from None
+        for path, entities in zip(paths, contents, strict=True):
             if len(paths) > 1:
                 print(f"{path.name}:")
             for name, info in sorted(entities.items()):

@@ -57,8 +57,12 @@ def recording_complete(path: Path) -> bool:
 def read_entities(path: Path) -> dict[str, dict]:
     """Per entity path of an .rrd file: rows per `step` value and whether it is static (has
     static rows alone: a plot's series style is static, its points are not), read with
-    rerun's own reader (for tests and `bopomdp view --check`)."""
+    rerun's own reader (for tests and `bopomdp view --check`). rerun's own log lines are off
+    (RUST_LOG, read when rerun is imported), so a damaged file is the caller's one line."""
+    import os
     import warnings
+
+    os.environ.setdefault("RUST_LOG", "off")
 
     import pyarrow.compute as pc
     from rerun.chunk import RrdReader
