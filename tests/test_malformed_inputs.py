@@ -321,3 +321,12 @@ def test_a_height_map_past_the_node_limit_is_refused_before_it_is_read(tmp_path,
     err = _refused(capsys, [*FLY, "--terrain", str(path), "--terrain-size", "400x400",
                             "--out", str(tmp_path / "o")])
     assert "5001 x 5001, more than 25,000,000 nodes" in err
+
+
+@pytest.mark.parametrize(("terrain", "size", "says"), [
+    ("props", "0.5x0.5", "props needs an area of at least 1 x 1 m"),  # was "high - low < 0"
+    ("two_pits", "1x100", "each side must be more than 1.4 m"),  # was the ActionSet's bounds
+])
+def test_an_area_smaller_than_the_actions_is_named(tmp_path, capsys, terrain, size, says):
+    assert says in _refused(capsys, [*FLY, "--terrain", terrain, "--terrain-size", size,
+                                     "--out", str(tmp_path / "o")])

@@ -113,7 +113,14 @@ def make_action_set(config: MissionConfig, terrain: Terrain) -> ActionSet:
 
 def check_altitude(config: MissionConfig, terrain: Terrain) -> None:
     """MissionError unless the flight altitude clears the highest point of the terrain by
-    MIN_CLEARANCE_M metres, and a given start lies over the terrain."""
+    MIN_CLEARANCE_M metres, a given start lies over the terrain, and the area leaves room
+    for the actions inside make_action_set's margin."""
+    room = 2 * (float(config.margin) + TURN_BACK_SWING * float(config.action_length))
+    width, depth = terrain.size
+    if not (width > room and depth > room):
+        raise MissionError(f"the terrain's {width:g} x {depth:g} m area leaves no room for "
+                           f"the actions: each side must be more than {room:g} m (twice "
+                           f"margin plus an action's widest swing)")
     top = float(np.max(terrain.heights))
     if config.altitude < top + MIN_CLEARANCE_M:
         raise MissionError(f"flight altitude {config.altitude} m is below the terrain "

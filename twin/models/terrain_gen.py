@@ -226,6 +226,9 @@ def props(rng: np.random.Generator, size: tuple[float, float] = (3.0, 3.0),
           resolution: float = 0.02, n_props: int = 4) -> Terrain:
     """The paper's real-world area: a flat 3x3 m floor with sharp-edged boxes (0.3-0.6 m
     sides, 0.15-0.45 m tall), placed without overlap and 0.2 m from the edges."""
+    if min(size) < 1.0:  # a box of 0.6 m and its edges: numpy's "high - low < 0" otherwise
+        raise TerrainError(f"props needs an area of at least 1 x 1 m (boxes up to 0.6 m, "
+                           f"0.2 m from the edges), got {size[0]:g} x {size[1]:g} m")
     gx, gy, xr, yr = _grid(size, resolution)
     h = np.zeros_like(gx)
     placed: list[tuple[float, float, float, float]] = []
