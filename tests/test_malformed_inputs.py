@@ -330,3 +330,15 @@ def test_a_height_map_past_the_node_limit_is_refused_before_it_is_read(tmp_path,
 def test_an_area_smaller_than_the_actions_is_named(tmp_path, capsys, terrain, size, says):
     assert says in _refused(capsys, [*FLY, "--terrain", terrain, "--terrain-size", size,
                                      "--out", str(tmp_path / "o")])
+
+
+@pytest.mark.parametrize(("flag", "value"), [
+    ("--duration", "-1"), ("--duration", "nan"),  # both served nothing and exited 0
+    ("--speed", "inf"),  # accepted: an unpaced vehicle
+    ("--seed", "-1"),  # numpy's "expected non-negative integer"
+    ("--range-fault", "stuck@nan"),
+    ("--stats", "{tmp}/no/such/folder/stats.json"),  # refused only when written, at the end
+])
+def test_a_bad_sitl_flag_is_refused_before_it_serves(tmp_path, capsys, flag, value):
+    err = _refused(capsys, ["sitl", "--duration", "1", flag, value.format(tmp=tmp_path)])
+    assert flag in err

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +31,8 @@ def link_faults(args: argparse.Namespace) -> LinkFaults:
         except ValueError:
             raise ConfigError(f"--range-fault takes KIND[@SIM_S], got {args.range_fault!r}") \
                 from None
+        if not (math.isfinite(start) and start >= 0):
+            raise ConfigError(f"--range-fault's @SIM_S must be a time >= 0 s, got {at!r}")
         if kind not in RANGE_FAULTS:
             raise ConfigError(f"--range-fault must be one of {', '.join(RANGE_FAULTS)}, got "
                               f"{kind!r}")
@@ -39,8 +43,18 @@ def run(args: argparse.Namespace, signing_key: bytes | None) -> int:
     """Serve until SIGTERM, SIGINT or --duration; returns the exit status."""
     if not 0 < args.port < 65536:
         raise ConfigError(f"--port must be in 1..65535, got {args.port}")
-    if not args.speed > 0:
-        raise ConfigError(f"--speed must be > 0, got {args.speed}")
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise ConfigError(f"--speed must be a finite number > 0, got {args.speed}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError(f"--duration must be a finite number of seconds > 0, got "
+                          f"{args.duration}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
+    if args.stats:  # checked now, not when it is written at the end of a long session
+        where = Path(args.stats)
+        if where.is_dir() or not where.parent.is_dir() or not os.access(where.parent, os.W_OK):
+            raise ConfigError(f"--stats {args.stats}: not a file that can be written (its "
+                              f"folder must exist)")
     start = None
     if args.start is not None:
         try:
