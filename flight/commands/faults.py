@@ -21,6 +21,7 @@ from flight.exits import EXIT_SAFE_STOP
 from flight.experiments.campaign import (
     COLUMNS,
     default_cases,
+    doc_text,
     markdown,
     run_campaign,
     tabulate,
@@ -100,6 +101,8 @@ def open_campaign(args: argparse.Namespace) -> tuple[RunFolder, CampaignSpec, Ou
 def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
     """Run (or resume) the campaign; returns the exit status."""
     integer(1, high=MAX_WORKERS).check("--workers", args.workers)
+    if args.doc:
+        doc_text(Path(args.doc))  # refused now, not after the campaign
     folder, spec, log = open_campaign(args)
     out = folder.path
     cases = tuple(parse_fault(c) for c in spec.cases)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import errno
 import math
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -259,12 +260,30 @@ def markdown(rows: list[dict], baseline_rmse: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_doc(path: Path, table: str, command: str) -> None:
-    """Replace the text between the campaign markers of `path` with the table."""
-    begin, end = "<!-- campaign -->", "<!-- /campaign -->"
-    text = path.read_text() if path.exists() else f"# Fault campaign\n\n{begin}\n{end}\n"
+DOC_BEGIN, DOC_END = "<!-- campaign -->", "<!-- /campaign -->"
+
+
+def doc_text(path: Path) -> str:
+    """The text of --doc's file (a new one's if missing), checked before the campaign runs
+    so that a bad --doc is refused at once, not after an hour of flights: ValueError unless
+    it can be read and written and has the campaign markers."""
+    begin, end = DOC_BEGIN, DOC_END
+    if path.is_dir() or not path.parent.is_dir() or not os.access(path.parent, os.W_OK):
+        raise ValueError(f"--doc {path}: not a file that can be written (its folder must "
+                         f"exist)")
+    try:
+        text = path.read_text() if path.exists() else f"# Fault campaign\n\n{begin}\n{end}\n"
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--doc {path}: cannot read it: {exc}") from None
     if begin not in text or end not in text:
         raise ValueError(f"{path} has no {begin} ... {end} section to write the table into")
+    return text
+
+
+def write_doc(path: Path, table: str, command: str) -> None:
+    """Replace the text between the campaign markers of `path` with the table."""
+    begin, end = DOC_BEGIN, DOC_END
+    text = doc_text(path)
     head, rest = text.split(begin, 1)
     _, tail = rest.split(end, 1)
     body = f"{begin}\nProduced by `{command}`:\n\n{table}{end}"
