@@ -348,6 +348,9 @@ def _dispatch(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     if args.command is None:
         raise UsageError(f"a command is required: one of {', '.join(COMMANDS)} (bopomdp "
                          f"--help, bopomdp COMMAND --help)")
+    for flag in ("out", "resume"):  # "" is the working directory to Path: never meant
+        if getattr(args, flag, None) == "":
+            raise UsageError(f"--{flag} must name a folder, got ''")
     if args.command == "fly":
         from flight.commands import fly
 

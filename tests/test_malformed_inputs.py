@@ -342,3 +342,19 @@ def test_an_area_smaller_than_the_actions_is_named(tmp_path, capsys, terrain, si
 def test_a_bad_sitl_flag_is_refused_before_it_serves(tmp_path, capsys, flag, value):
     err = _refused(capsys, ["sitl", "--duration", "1", flag, value.format(tmp=tmp_path)])
     assert flag in err
+
+
+@pytest.mark.parametrize("doc", ["{tmp}/no/such/folder/faults.md", "{tmp}/plain.md"])
+def test_a_bad_campaign_doc_is_refused_before_any_flight(tmp_path, capsys, doc):
+    # Refused only after every flight of the campaign, when the table was written into it.
+    (tmp_path / "plain.md").write_text("no campaign markers here\n")
+    _refused(capsys, ["faults", "--seeds", "1", "--steps", "1", "--quiet", "--doc",
+                      doc.format(tmp=tmp_path), "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv", [[*FLY, "--out", ""], ["fly", "--resume", ""],
+                                  ["experiment", "--out", ""], ["faults", "--resume", ""]])
+def test_an_empty_folder_name_is_refused(capsys, argv):
+    # "" is the working directory to Path: `fly --out ""` said " is not empty" of it.
+    assert "must name a folder" in _refused(capsys, argv)
