@@ -19,3 +19,20 @@ reads it once, when numpy is first imported; set OPENBLAS_NUM_THREADS yourself t
 import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def _quiet_matplotlib_cache_dir() -> None:
+    """Drop matplotlib's two stderr lines when HOME is read-only or unset (it then uses a
+    temporary cache folder by itself): a flight's stderr is bopomdp's one-line messages."""
+    import logging
+
+    def keep(record: logging.LogRecord) -> bool:
+        text = str(record.msg)
+        return not (text.startswith("mkdir -p failed for path")
+                    or text.startswith("Matplotlib created a temporary cache directory")
+                    or "is not a writable directory" in text)
+
+    logging.getLogger("matplotlib").addFilter(keep)
+
+
+_quiet_matplotlib_cache_dir()

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import subprocess
 import sys
 from importlib import metadata
 from pathlib import Path
@@ -298,3 +300,18 @@ def test_folder_names_are_relative_to_the_working_directory(tmp_path, monkeypatc
     (made,) = (tmp_path / "runs").iterdir()
     assert made.name.startswith("fly-") and (made / "summary.json").exists()
     assert Path(made).is_dir()
+
+
+def test_a_home_that_cannot_hold_a_cache_adds_nothing_to_stderr(tmp_path):
+    # HOME a file (as read-only for matplotlib as a read-only mount, even for root):
+    # matplotlib printed two lines about its cache folder on every flight.
+    home = tmp_path / "home"
+    home.write_text("")
+    env = {k: v for k, v in os.environ.items() if k not in ("MPLCONFIGDIR", "XDG_CONFIG_HOME",
+                                                           "XDG_CACHE_HOME")}
+    env["HOME"] = str(home)
+    done = subprocess.run([sys.executable, "-m", "flight.cli", "fly", "--link", "kinematic",
+                           "--steps", "1", "--quiet", "--rerun", "off", "--out",
+                           str(tmp_path / "o")], capture_output=True, text=True, env=env,
+                          check=False, timeout=300)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
