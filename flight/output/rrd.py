@@ -54,15 +54,29 @@ def recording_complete(path: Path) -> bool:
     return True
 
 
+def _import_rerun_quietly() -> None:
+    """Import rerun with its Rust log lines off, unless RUST_LOG is set or it is imported."""
+    import os
+    import sys
+
+    if "rerun" in sys.modules or "RUST_LOG" in os.environ:
+        return
+    os.environ["RUST_LOG"] = "off"
+    try:
+        import rerun.chunk  # noqa: F401
+    finally:
+        del os.environ["RUST_LOG"]
+
+
 def read_entities(path: Path) -> dict[str, dict]:
     """Per entity path of an .rrd file: rows per `step` value and whether it is static (has
     static rows alone: a plot's series style is static, its points are not), read with
     rerun's own reader (for tests and `bopomdp view --check`). rerun's own log lines are off
-    (RUST_LOG, read when rerun is imported), so a damaged file is the caller's one line."""
-    import os
+    (RUST_LOG, read when rerun is first imported), so a damaged file is the caller's one
+    line; only for that import, so that processes started later (a viewer) log as ever."""
     import warnings
 
-    os.environ.setdefault("RUST_LOG", "off")
+    _import_rerun_quietly()
 
     import pyarrow.compute as pc
     from rerun.chunk import RrdReader
