@@ -344,6 +344,18 @@ def test_a_bad_sitl_flag_is_refused_before_it_serves(tmp_path, capsys, flag, val
     assert flag in err
 
 
+def test_a_sitl_port_in_use_or_a_bad_host_is_named(capsys):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        err = _refused(capsys, ["sitl", "--duration", "1", "--port", str(port)])
+    assert f"cannot listen on udp 127.0.0.1:{port}: Address already in use" in err
+    err = _refused(capsys, ["sitl", "--duration", "1", "--host", "no-such-host.invalid"])
+    assert "cannot listen on udp no-such-host.invalid" in err
+
+
 @pytest.mark.parametrize("doc", ["{tmp}/no/such/folder/faults.md", "{tmp}/plain.md"])
 def test_a_bad_campaign_doc_is_refused_before_any_flight(tmp_path, capsys, doc):
     # Refused only after every flight of the campaign, when the table was written into it.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +64,12 @@ def run(args: argparse.Namespace, signing_key: bytes | None) -> int:
             raise ConfigError(f"--start takes X,Y in metres, got {args.start!r}") from None
         start = (x, y)
     faults = link_faults(args)
+    try:  # named here: the bind inside serve reported a bare "[Errno 98] ..."
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind((args.host, args.port))
+    except OSError as exc:
+        raise ConfigError(f"cannot listen on udp {args.host}:{args.port}: "
+                          f"{exc.strerror or exc}") from None
     if args.autopilot not in AUTOPILOTS:
         raise ConfigError(f"--autopilot must be one of {', '.join(AUTOPILOTS)}, got "
                           f"{args.autopilot!r}")
