@@ -79,6 +79,7 @@ def test_heartbeat_stops_mission_holds_then_lands_within_deadline(tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == EXIT_SAFE_STOP
     assert len(err) == 1 and "link_lost" in err[0] and "held, then landed" in err[0]
+    assert "landed; landed" not in err[0]  # the failsafe's own words, not said twice
     assert summary["status"] == "link_lost" and 0 < summary["steps_flown"] < 40
     s = json.loads(stats_path.read_text())
     t_stop = s["heartbeat_stopped_wall"]  # first heartbeat *not* sent

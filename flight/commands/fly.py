@@ -423,7 +423,8 @@ def _exit_status(result: MissionResult, out: Path, refused: dict[str, str],
             cause = f"failsafe disk_full: writing {name}: {error}"
         resume = (f"; resume with --resume {out} once there is space"
                   if result.status == "disk_full" or refused else "")
-        print(f"bopomdp: error: {cause}; landed; {_kept(out, refused)}{recording}{resume}",
+        landed = "" if cause.endswith("landed") else "; landed"  # link_lost says it already
+        print(f"bopomdp: error: {cause}{landed}; {_kept(out, refused)}{recording}{resume}",
               file=sys.stderr)
         return EXIT_SAFE_STOP
     if lost:
