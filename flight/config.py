@@ -191,12 +191,22 @@ def from_mapping(cls: type, data: Mapping[str, Any], source: str = "config",
     return cls(**values)
 
 
+# A config or sweep file is a few hundred bytes; reading at most this much keeps --config
+# /dev/zero (or any endless stream) a one-line refusal rather than memory filling up.
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load_toml(path: str | Path) -> dict[str, Any]:
-    """Parse a TOML file; ConfigError with a one-line message if unreadable or malformed."""
+    """Parse a TOML file; ConfigError with a one-line message if unreadable, malformed or
+    larger than MAX_CONFIG_BYTES (a pipe, `--config <(...)`, is read like a file)."""
     path = Path(path)
     try:
         with path.open("rb") as fh:
-            return tomllib.load(fh)
+            data = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(data) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: more than {MAX_CONFIG_BYTES >> 20} MiB: not a "
+                              f"config file")
+        return tomllib.loads(data.decode("utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {' '.join(str(exc).split())}") from None
     except OSError as exc:

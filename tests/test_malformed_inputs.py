@@ -370,3 +370,13 @@ def test_a_bad_campaign_doc_is_refused_before_any_flight(tmp_path, capsys, doc):
 def test_an_empty_folder_name_is_refused(capsys, argv):
     # "" is the working directory to Path: `fly --out ""` said " is not empty" of it.
     assert "must name a folder" in _refused(capsys, argv)
+
+
+@pytest.mark.parametrize("argv", [[*FLY, "--config", "/dev/zero"],
+                                  ["experiment", "--sweep", "/dev/zero"],
+                                  [*FLY, "--signing-key", "/dev/zero"]])
+def test_an_endless_file_is_refused_not_read_for_ever(tmp_path, capsys, argv):
+    # Each was read whole: memory filled until the process was killed (not run here before
+    # the fix, for that reason: a 20 s probe grew without end).
+    assert "more than" in _refused(capsys, [*argv, "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()

@@ -33,15 +33,22 @@ def parse_link_spec(spec: str) -> tuple[str, int | None]:
                      f"udpout:HOST:PORT, tcp:HOST:PORT or /dev/DEVICE:BAUD")
 
 
+MAX_KEY_FILE_BYTES = 1 << 16
+
+
 def load_signing_key(path: str | Path) -> bytes:
     """The 32-byte MAVLink 2 secret key: a file of exactly 32 bytes is the key itself;
     otherwise its text (stripped) is a passphrase, hashed with SHA-256 (as MAVProxy does).
     LinkError if the file cannot be read or is empty."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with path.open("rb") as fh:  # at most 64 KiB: --signing-key /dev/zero never ends
+            data = fh.read(MAX_KEY_FILE_BYTES + 1)
     except OSError as exc:
         raise LinkError(f"cannot read signing key {path}: {exc.strerror or exc}") from None
+    if len(data) > MAX_KEY_FILE_BYTES:
+        raise LinkError(f"signing key {path} is more than {MAX_KEY_FILE_BYTES >> 10} KiB: "
+                        f"not a key or passphrase file")
     if len(data) == 32:
         return data
     text = data.strip()
