@@ -72,15 +72,20 @@ def integer(low: int, what: str | None = None, high: int | None = None) -> Rule:
     return Rule(what, lambda v: is_int(v) and v >= low and (high is None or v <= high), int)
 
 
-def number(low: float | None = None, strict: bool = False, what: str | None = None) -> Rule:
-    """A finite number, >= low (> low when strict), converted to float."""
+def number(low: float | None = None, strict: bool = False, what: str | None = None,
+           high: float | None = None) -> Rule:
+    """A finite number, >= low (> low when strict) and <= high (a limit of flight.limits,
+    named in the refusal), converted to float."""
     if what is None:
         what = ("a finite number" if low is None
                 else "a positive number" if (low == 0 and strict)
                 else "a non-negative number" if low == 0
                 else f"a number {'>' if strict else '>='} {low:g}")
-    return Rule(what, lambda v: is_number(v) and (low is None or (v > low if strict
-                                                                  else v >= low)), float)
+        if high is not None:
+            what += f", at most {high:g} (flight.limits)"
+    return Rule(what, lambda v: (is_number(v) and (low is None or (v > low if strict
+                                                                   else v >= low))
+                                 and (high is None or v <= high)), float)
 
 
 def one_of(names: Callable[[], Any] | tuple, kind: str | None = None) -> Rule:
@@ -186,12 +191,22 @@ def from_mapping(cls: type, data: Mapping[str, Any], source: str = "config",
     return cls(**values)
 
 
+# A config or sweep file is a few hundred bytes; reading at most this much keeps --config
+# /dev/zero (or any endless stream) a one-line refusal rather than memory filling up.
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load_toml(path: str | Path) -> dict[str, Any]:
-    """Parse a TOML file; ConfigError with a one-line message if unreadable or malformed."""
+    """Parse a TOML file; ConfigError with a one-line message if unreadable, malformed or
+    larger than MAX_CONFIG_BYTES (a pipe, `--config <(...)`, is read like a file)."""
     path = Path(path)
     try:
         with path.open("rb") as fh:
-            return tomllib.load(fh)
+            data = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(data) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: more than {MAX_CONFIG_BYTES >> 20} MiB: not a "
+                              f"config file")
+        return tomllib.loads(data.decode("utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {' '.join(str(exc).split())}") from None
     except OSError as exc:

@@ -25,12 +25,13 @@ SETTINGS = settings(max_examples=25, deadline=None,
 FLY = ["fly", "--link", "kinematic", "--steps", "1", "--quiet", "--rerun", "off"]
 
 
-def _refused(capsys, argv) -> None:
+def _refused(capsys, argv) -> str:
     capsys.readouterr()
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("bopomdp: error: ") and err.count("\n") == 1, err
     assert "Traceback" not in err
+    return err
 
 
 def _not_float(s: str) -> bool:
@@ -183,6 +184,23 @@ def test_malformed_resume_logs(tmp_path, capsys, good_run, name, data, how):
     assert err.startswith("bopomdp: error: ") and err.count("\n") == 1
 
 
+@pytest.mark.parametrize("how", ["missing", "empty"])
+def test_a_resume_without_the_readings_of_its_steps_is_refused(tmp_path, capsys, good_run,
+                                                               how):
+    # Resumed, it warned that the replay differed, then rewrote summary.json from a belief
+    # of no readings ("observations": 0): the finished flight's result was replaced.
+    run = tmp_path / "run"
+    shutil.copytree(good_run, run)
+    summary = (run / "summary.json").read_bytes()
+    if how == "missing":
+        (run / "observations.csv").unlink()
+    else:
+        (run / "observations.csv").write_text("")
+    err = _refused(capsys, ["fly", "--resume", str(run), "--quiet", "--rerun", "off"])
+    assert "observations.csv is missing or empty" in err
+    assert (run / "summary.json").read_bytes() == summary
+
+
 @SETTINGS
 @given(text=st.one_of(st.text(max_size=60),
                       st.just('{"config": {"steps": -1}, "link": "twin", "faults": []}'),
@@ -259,3 +277,109 @@ def test_a_mesh_with_a_nan_vertex_is_refused(tmp_path, capsys):
 
 def test_a_sitl_start_off_the_map_is_refused(capsys):
     _refused(capsys, ["sitl", "--terrain", "hills", "--start", "500,500", "--duration", "1"])
+
+
+# --- absurd magnitudes ----------------------------------------------------------------------------
+@pytest.mark.parametrize("line", [
+    "noise_std = 1e200",  # its square overflowed: an OverflowError traceback
+    "kappa = 1e308", "kernel_variance = 1e308", "lengthscale = 1e308", "lengthscale = 1e-308",
+    "noise_var = 1e308", "prior_mean = -1e308", "altitude = 1e308", "margin = 1e308",
+    "variance_bounds = [1e-308, 1e308]", "lengthscale_bounds = [1e-308, 1e308]",
+])
+def test_a_magnitude_past_its_limit_is_one_line(tmp_path, capsys, line):
+    # With fixed hyper-parameters nothing else bounds them: these flew with RuntimeWarnings
+    # and infinite rewards, or died in a traceback (flight.limits: lengths, variances, kappa).
+    (tmp_path / "m.toml").write_text(line + "\n")
+    err = _refused(capsys, [*FLY, "--hyper", "fixed", "--config", str(tmp_path / "m.toml"),
+                            "--out", str(tmp_path / "o")])
+    assert "(flight.limits)" in err and line.split()[0] in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_terrain_heights_past_their_limit_are_one_line(tmp_path, capsys):
+    path = tmp_path / "deep.npy"
+    np.save(path, np.full((5, 5), -1e308))  # a flat map: every check before the GP passed
+    mesh = tmp_path / "tall.obj"
+    mesh.write_text("v 0 0 0\nv 4 0 0\nv 0 4 1e300\nf 1 2 3\n")
+    # (Refused before too, but after the GP's RuntimeWarnings: now named at the terrain.)
+    for argv in (["--terrain", str(path), "--terrain-size", "4x4"],
+                 ["--terrain-scale", "1e308"],  # hills times 1e308 overflowed
+                 ["--terrain", str(mesh)]):
+        assert "(flight.limits)" in _refused(capsys, [*FLY, *argv, "--out",
+                                                       str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("ext", ["npy", "png"])
+def test_a_height_map_past_the_node_limit_is_refused_before_it_is_read(tmp_path, capsys, ext):
+    # 5001 x 5001 nodes (MAX_TERRAIN_NODES is 25 million): the generators' and meshes' grids
+    # were checked, a height map's was read whole (for a .npy, 100 MB here) and flown.
+    from PIL import Image
+
+    path = tmp_path / f"big.{ext}"
+    if ext == "npy":
+        np.save(path, np.zeros((5001, 5001), dtype=np.float32))
+    else:
+        Image.fromarray(np.zeros((5001, 5001), dtype=np.uint8)).save(path)
+    err = _refused(capsys, [*FLY, "--terrain", str(path), "--terrain-size", "400x400",
+                            "--out", str(tmp_path / "o")])
+    assert "5001 x 5001, more than 25,000,000 nodes" in err
+
+
+@pytest.mark.parametrize(("terrain", "size", "says"), [
+    ("props", "0.5x0.5", "props needs an area of at least 1 x 1 m"),  # was "high - low < 0"
+    ("two_pits", "1x100", "each side must be more than 1.4 m"),  # was the ActionSet's bounds
+])
+def test_an_area_smaller_than_the_actions_is_named(tmp_path, capsys, terrain, size, says):
+    assert says in _refused(capsys, [*FLY, "--terrain", terrain, "--terrain-size", size,
+                                     "--out", str(tmp_path / "o")])
+
+
+@pytest.mark.parametrize(("flag", "value"), [
+    ("--duration", "-1"), ("--duration", "nan"),  # both served nothing and exited 0
+    ("--speed", "inf"),  # accepted: an unpaced vehicle
+    ("--seed", "-1"),  # numpy's "expected non-negative integer"
+    ("--range-fault", "stuck@nan"),
+    ("--stats", "{tmp}/no/such/folder/stats.json"),  # refused only when written, at the end
+])
+def test_a_bad_sitl_flag_is_refused_before_it_serves(tmp_path, capsys, flag, value):
+    err = _refused(capsys, ["sitl", "--duration", "1", flag, value.format(tmp=tmp_path)])
+    assert flag in err
+
+
+def test_a_sitl_port_in_use_or_a_bad_host_is_named(capsys):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        err = _refused(capsys, ["sitl", "--duration", "1", "--port", str(port)])
+    assert f"cannot listen on udp 127.0.0.1:{port}: Address already in use" in err
+    err = _refused(capsys, ["sitl", "--duration", "1", "--host", "no-such-host.invalid"])
+    assert "cannot listen on udp no-such-host.invalid" in err
+
+
+@pytest.mark.parametrize("doc", ["{tmp}/no/such/folder/faults.md", "{tmp}/plain.md"])
+def test_a_bad_campaign_doc_is_refused_before_any_flight(tmp_path, capsys, doc):
+    # Refused only after every flight of the campaign, when the table was written into it.
+    (tmp_path / "plain.md").write_text("no campaign markers here\n")
+    _refused(capsys, ["faults", "--seeds", "1", "--steps", "1", "--quiet", "--doc",
+                      doc.format(tmp=tmp_path), "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv", [[*FLY, "--out", ""], ["fly", "--resume", ""],
+                                  ["experiment", "--out", ""], ["faults", "--resume", ""]])
+def test_an_empty_folder_name_is_refused(capsys, argv):
+    # "" is the working directory to Path: `fly --out ""` said " is not empty" of it.
+    assert "must name a folder" in _refused(capsys, argv)
+
+
+@pytest.mark.parametrize("argv", [[*FLY, "--config", "/dev/zero"],
+                                  ["experiment", "--sweep", "/dev/zero"],
+                                  [*FLY, "--signing-key", "/dev/zero"]])
+def test_an_endless_file_is_refused_not_read_for_ever(tmp_path, capsys, argv):
+    # Each was read whole: memory filled until the process was killed (not run here before
+    # the fix, for that reason: a 20 s probe grew without end).
+    assert "more than" in _refused(capsys, [*argv, "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()

@@ -21,6 +21,7 @@ from flight.exits import EXIT_SAFE_STOP
 from flight.experiments.campaign import (
     COLUMNS,
     default_cases,
+    doc_text,
     markdown,
     run_campaign,
     tabulate,
@@ -34,7 +35,7 @@ from flight.experiments.campaign_record import (
 )
 from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.output.durable import disk_full, os_error_text, write_atomic
-from flight.output.run_folder import RunFolder, open_folder
+from flight.output.run_folder import RunFolder, open_folder, refuse_other_runs
 from twin.faults import parse_fault
 
 DEFAULTS = {"seeds": 3, "steps": 8, "iterations": 20, "depth": 2, "clearance": 0.15}
@@ -85,6 +86,7 @@ def open_campaign(args: argparse.Namespace) -> tuple[RunFolder, CampaignSpec, Ou
     spec = campaign_from_args(args)
     folder = open_folder(args.out, "faults")
     out = folder.path
+    refuse_other_runs(folder, "faults")
     if (out / CAMPAIGN_FILE).exists() or (out / OUTCOMES_FILE).exists():
         raise ConfigError(f"{out} already holds a campaign: resume it with --resume {out}, "
                           f"or choose another --out")
@@ -99,6 +101,8 @@ def open_campaign(args: argparse.Namespace) -> tuple[RunFolder, CampaignSpec, Ou
 def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
     """Run (or resume) the campaign; returns the exit status."""
     integer(1, high=MAX_WORKERS).check("--workers", args.workers)
+    if args.doc:
+        doc_text(Path(args.doc))  # refused now, not after the campaign
     folder, spec, log = open_campaign(args)
     out = folder.path
     cases = tuple(parse_fault(c) for c in spec.cases)

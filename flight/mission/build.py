@@ -14,7 +14,7 @@ from planner.kernels import make_kernel
 from planner.local import LOCAL_TOL
 from planner.planners import PlannerConfig, make_planner
 from planner.sparse import SparseGP
-from twin.models.terrain_gen import Terrain, make_terrain
+from twin.models.terrain_gen import MAX_TERRAIN_HEIGHT_M, Terrain, make_terrain
 
 # The learned belief's prior widths: the standard deviation of each parameter's log. The
 # signal variance is the least known before flying (a flat floor or metres of relief:
@@ -78,6 +78,11 @@ def mission_terrain(config: MissionConfig) -> Terrain:
     terrain = make_terrain(spec, terrain_stream(seed), config.terrain_size)
     if config.terrain_scale == 1.0:
         return terrain
+    peak = float(np.max(np.abs(terrain.heights)))
+    if peak * config.terrain_scale > MAX_TERRAIN_HEIGHT_M:  # checked before it overflows
+        raise MissionError(f"terrain_scale {config.terrain_scale:g} raises the terrain's "
+                           f"heights to {peak * config.terrain_scale:g} m, past the limit "
+                           f"of {MAX_TERRAIN_HEIGHT_M:g} m (flight.limits)")
     return Terrain(terrain.heights * config.terrain_scale, terrain.x_range, terrain.y_range,
                    terrain.name)
 
@@ -116,7 +121,14 @@ def make_action_set(config: MissionConfig, terrain: Terrain) -> ActionSet:
 
 def check_altitude(config: MissionConfig, terrain: Terrain) -> None:
     """MissionError unless the flight altitude clears the highest point of the terrain by
-    MIN_CLEARANCE_M metres, and a given start lies over the terrain."""
+    MIN_CLEARANCE_M metres, a given start lies over the terrain, and the area leaves room
+    for the actions inside make_action_set's margin."""
+    room = 2 * (float(config.margin) + TURN_BACK_SWING * float(config.action_length))
+    width, depth = terrain.size
+    if not (width > room and depth > room):
+        raise MissionError(f"the terrain's {width:g} x {depth:g} m area leaves no room for "
+                           f"the actions: each side must be more than {room:g} m (twice "
+                           f"margin plus an action's widest swing)")
     top = float(np.max(terrain.heights))
     if config.altitude < top + MIN_CLEARANCE_M:
         raise MissionError(f"flight altitude {config.altitude} m is below the terrain "

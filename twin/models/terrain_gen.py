@@ -45,6 +45,11 @@ class Terrain:
             bad = np.argwhere(~np.isfinite(h))[0]
             raise TerrainError(f"terrain {self.name!r}: height at row {bad[0]}, column "
                                f"{bad[1]} is {h[bad[0], bad[1]]}")
+        if np.max(np.abs(h)) > MAX_TERRAIN_HEIGHT_M:
+            bad = np.unravel_index(np.argmax(np.abs(h)), h.shape)
+            raise TerrainError(f"terrain {self.name!r}: height at row {bad[0]}, column "
+                               f"{bad[1]} is {h[bad]:g} m, past the limit of "
+                               f"{MAX_TERRAIN_HEIGHT_M:g} m (flight.limits)")
         for label, (lo, hi) in (("x", self.x_range), ("y", self.y_range)):
             if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
                 raise TerrainError(f"terrain {self.name!r}: bad {label} range ({lo}, {hi})")
@@ -157,6 +162,9 @@ def grid_mesh(xs: np.ndarray, ys: np.ndarray, z: np.ndarray) -> tuple[np.ndarray
 # The most grid nodes a terrain may have: 25 million float64 heights are 200 MB, and the
 # twin's MuJoCo height field and the metrics' grids hold copies; 500 x 500 m at 0.1 m.
 MAX_TERRAIN_NODES = 25_000_000
+# Heights within 1,000 km of zero (flight.limits.MAX_LENGTH_M): squared slopes and the
+# belief's variances of a terrain past it overflow (a -1e308 m height map gave warnings).
+MAX_TERRAIN_HEIGHT_M = 1e6
 
 
 def check_grid_size(nx: int, ny: int, what: str) -> None:
@@ -218,6 +226,9 @@ def props(rng: np.random.Generator, size: tuple[float, float] = (3.0, 3.0),
           resolution: float = 0.02, n_props: int = 4) -> Terrain:
     """The paper's real-world area: a flat 3x3 m floor with sharp-edged boxes (0.3-0.6 m
     sides, 0.15-0.45 m tall), placed without overlap and 0.2 m from the edges."""
+    if min(size) < 1.0:  # a box of 0.6 m and its edges: numpy's "high - low < 0" otherwise
+        raise TerrainError(f"props needs an area of at least 1 x 1 m (boxes up to 0.6 m, "
+                           f"0.2 m from the edges), got {size[0]:g} x {size[1]:g} m")
     gx, gy, xr, yr = _grid(size, resolution)
     h = np.zeros_like(gx)
     placed: list[tuple[float, float, float, float]] = []
@@ -300,6 +311,15 @@ def _load_npy(path: Path) -> np.ndarray:
         if fh.read(len(NPY_MAGIC)) != NPY_MAGIC:
             raise TerrainError(f"cannot read height map {path}: not a .npy file (no NumPy "
                                f"header)")
+        try:  # the header's shape, checked before the array is read into memory
+            fh.seek(0)
+            version = np.lib.format.read_magic(fh)
+            read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0)  # 3.0: 2.0's in UTF-8
+            shape = read(fh)[0]
+        except (ValueError, SyntaxError, TypeError, UnicodeDecodeError):
+            shape = ()  # a damaged header: np.load below names it
+    _check_map_size(path, shape)
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as exc:
@@ -307,6 +327,14 @@ def _load_npy(path: Path) -> np.ndarray:
             raise TerrainError(f"cannot read height map {path}: it holds Python objects, "
                                f"not an array of numbers") from None
         raise TerrainError(f"cannot read height map {path}: a damaged .npy file") from None
+
+
+def _check_map_size(path: Path, shape: tuple[int, ...]) -> None:
+    """TerrainError when a height map of `shape` has more than MAX_TERRAIN_NODES values."""
+    if len(shape) >= 2 and int(np.prod(shape, dtype=object)) > MAX_TERRAIN_NODES:
+        dims = " x ".join(str(n) for n in shape)
+        raise TerrainError(f"height map {path} is {dims}, more than {MAX_TERRAIN_NODES:,} "
+                           f"nodes (flight.limits): use a smaller map")
 
 
 def from_height_map(path: Path, size: tuple[float, float]) -> Terrain:
@@ -317,7 +345,10 @@ def from_height_map(path: Path, size: tuple[float, float]) -> Terrain:
             h = _load_npy(path)
         else:
             import matplotlib.image as mpimg
+            from PIL import Image
 
+            with Image.open(path) as header:  # its size, before the pixels are decoded
+                _check_map_size(path, header.size[::-1])
             img = mpimg.imread(path)
             h = img[..., :3].mean(axis=-1) if img.ndim == 3 else img
             # PNG rows run top to bottom; our row 0 is the smallest y.
@@ -349,6 +380,9 @@ def from_mesh(path: Path, resolution: float = 0.05) -> Terrain:
         raise TerrainError(f"mesh {path} has no triangles")
     if not np.all(np.isfinite(mesh.vertices)):
         raise TerrainError(f"mesh {path} has vertices that are not finite numbers")
+    if np.max(np.abs(mesh.vertices)) > MAX_TERRAIN_HEIGHT_M:
+        raise TerrainError(f"mesh {path} has a vertex past {MAX_TERRAIN_HEIGHT_M:g} m "
+                           f"from the origin (flight.limits)")
     mesh.process(validate=True)
     if len(mesh.faces) == 0:
         raise TerrainError(f"mesh {path} has no triangles of non-zero area")
