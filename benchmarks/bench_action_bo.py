@@ -29,6 +29,12 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    at 75 seeded with the seven (section 5's count) for reference, as multiples of
    bopomdp's time at 300 on the five, each pose planned by each in turn (the equal-time
    count of its experiments comes from here).
+7. The widening coefficient k on section 6's tree (+-90 seeded with the five), depth 4:
+   bopomdp-continuous with k = 1 at 110, 130 and 150 iterations and with k = 2 at 90,
+   110, 130 and 150, and k = 0.5 at 150 (section 6's count) for reference, as multiples
+   of bopomdp's time at 300 on the five, each pose planned by each in turn, with the
+   root's children after the search (the equal-time counts of the k screen come from
+   here).
 
 Run one section alone: bench_action_bo.py 5.
 """
@@ -239,8 +245,39 @@ def seeded_with_five() -> None:
               f"{r[-1]:.2f}x")
 
 
+def widening_coefficient() -> None:
+    from planner.planners import PlannerConfig, make_planner
+
+    counts = {1.0: (110, 130, 150), 2.0: (90, 110, 130, 150)}
+    print("7. depth 4, +-90 seeded with the five, widening k: bopomdp-continuous with "
+          + "; ".join(f"k = {k:g} at {' / '.join(map(str, c))}" for k, c in counts.items())
+          + " iterations (and k = 0.5 at 150), median time as a multiple of bopomdp's at "
+          "300 on the five [mean root children]")
+    runs = [(0.5, 150)] + [(k, it) for k, c in counts.items() for it in c]
+    for n in (50, 200, 400):
+        gp, five, poses = mission_belief(n, np.random.default_rng(n))
+        widest = float(np.radians(90.0))
+        seeded = ActionSet(turns=five.turns, bounds=five.bounds, margin=five.margin,
+                           turn_span=(-widest, widest))
+        poses = _poses(five, poses)
+        planners = [make_planner("bopomdp", PlannerConfig(depth=4, iterations=300),
+                                 np.random.default_rng(1), five)]
+        planners += [make_planner("bopomdp-continuous",
+                                  PlannerConfig(depth=4, iterations=it, widen_k=k),
+                                  np.random.default_rng(1), seeded) for k, it in runs]
+        for p in planners:
+            p.decide(gp, poses[0])  # warm-up
+        decisions = [[p.decide(gp, q) for p in planners] for q in poses]
+        t = np.median([[d.planning_time_s for d in row] for row in decisions], axis=0)
+        children = np.mean([[len(d.candidates) for d in row] for row in decisions], axis=0)
+        r = t[1:] / t[0]
+        print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; "
+              + "; ".join(f"k {k:g} at {it}: {x:.2f}x [{c:.1f}]"
+                          for (k, it), x, c in zip(runs, r, children[1:], strict=True)))
+
+
 SECTIONS = {"1": acquisition, "2": widening, "3": equal_time, "4": proposal_share,
-            "5": wider_turns, "6": seeded_with_five}
+            "5": wider_turns, "6": seeded_with_five, "7": widening_coefficient}
 
 if __name__ == "__main__":
     for key in sys.argv[1:] or SECTIONS:

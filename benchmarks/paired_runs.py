@@ -42,9 +42,11 @@ def load(run: Path, planner: str):
 def _settings(mission: dict) -> str:
     """The settings that may differ between paired runs (earlier runs flew 60 degrees)."""
     seeds = mission.get("discrete_turn_deg")
+    k = mission.get("widen_k", 0.5)  # absent in earlier runs, which widened at 0.5
     return (f"{mission.get('iterations')} iterations, widest turn "
             f"{mission.get('max_turn_deg', 60.0):g} degrees"
-            + ("" if seeds is None else f", discrete set to {seeds:g}"))
+            + ("" if seeds is None else f", discrete set to {seeds:g}")
+            + ("" if k == 0.5 else f", widen_k {k:g}"))
 
 
 def main(argv: list[str]) -> None:

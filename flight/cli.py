@@ -141,6 +141,10 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help="the widest turn of the discrete set alone, at most --max-turn-deg: "
                         "the continuous planners seed each node with it and widen over the "
                         "whole --max-turn-deg (default: --max-turn-deg)")
+    p.add_argument("--widen-k", type=float, default=None, metavar="K",
+                   help=f"the continuous planners' progressive widening: at most "
+                        f"max(offered, floor(K sqrt N)) children a node after N visits "
+                        f"(default {M.widen_k:g})")
     p.add_argument("--refit-every", type=int, default=None, metavar="N",
                    help=f"refit a learned belief every N steps (default {M.refit_every})")
     p.add_argument("--config", default=None, metavar="TOML",

@@ -42,6 +42,7 @@ class PlannerConfig:
     local_tol: plan on the exact local posterior (planner/local.py: only the observations
         within the tree's reach plus the kernel's screening radius at this tolerance), or
         None to plan on the whole belief.
+    widen_k: the continuous trees' progressive-widening coefficient (ActionBO.widen_k).
     """
 
     kappa: float = 5.0
@@ -54,6 +55,7 @@ class PlannerConfig:
     choose: str = "reward"
     units: str = "paper"
     local_tol: float | None = None
+    widen_k: float = ActionBO.widen_k
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.kappa) and self.kappa >= 0):
@@ -70,6 +72,7 @@ class PlannerConfig:
         if self.local_tol is not None and not 0 < self.local_tol < 1:
             raise ValueError(f"local_tol must be in (0, 1) or None, got {self.local_tol}")
         MCTS(self.depth, self.iterations, self.kappa_mc, self.discount, self.choose)  # validates
+        ActionBO(widen_k=self.widen_k)  # validates
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -186,11 +189,13 @@ class ContinuousTreePlanner(TreePlanner):
 
     name = "bopomdp-continuous"
     tree_search = BOMCTS
-    action_bo: ActionBO | None = None  # the proposal's settings; None: ActionBO's defaults
+    # The proposal's settings; None: ActionBO's defaults with the config's widen_k.
+    action_bo: ActionBO | None = None
 
     def _tree(self, c: PlannerConfig) -> MCTS:
+        settings = self.action_bo if self.action_bo is not None else ActionBO(widen_k=c.widen_k)
         return self.tree_search(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose,
-                                settings=self.action_bo)
+                                settings=settings)
 
 
 class ContinuousSBOPlanner(ContinuousTreePlanner):

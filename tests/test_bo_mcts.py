@@ -349,3 +349,58 @@ def test_the_mission_seeds_the_continuous_turn_with_discrete_turn_deg(tmp_path, 
     err = capsys.readouterr().err
     assert err.startswith("bopomdp: error:") and "discrete_turn_deg" in err
     assert err.count("\n") == 1
+
+
+@pytest.mark.parametrize("k", [0.5, 1.0, 2.0])
+def test_a_larger_widen_k_widens_earlier(k):
+    # The root of a search of I iterations was visited I - 1 times before its last
+    # expansion, so it holds max(5, floor(k sqrt(I - 1))) children (the span, +-90 seeded
+    # with the five, has room for 24 of them): six first after 145 iterations with k = 0.5,
+    # 37 with k = 1, 10 with k = 2; after 150, 6, 12 and 24.
+    gp = belief()
+    pose = Pose(0.0, 0.0, 0.3)
+    for iterations in (10, 37, 145, 150):
+        result = BOMCTS(3, iterations, settings=ActionBO(widen_k=k)).search(
+            Lookahead(gp, 5.0), pose, SEEDED, np.random.default_rng(0))
+        expected = max(len(SEEDED.actions(pose)), int(np.floor(k * np.sqrt(iterations - 1))))
+        assert len(result.children) == expected, (k, iterations)
+
+
+def test_the_mission_widen_k_reaches_the_tree_and_its_flights_repeat(tmp_path, capsys):
+    import json
+
+    from flight.cli import main
+    from flight.config import ConfigError
+    from flight.mission.build import planner_config
+    from flight.mission.config import MissionConfig
+
+    # The default is ActionBO's own k (every seeded result stays); the key reaches the tree.
+    assert MissionConfig().widen_k == ActionBO().widen_k == 0.5
+    gp, pose = belief(), Pose(0.0, 0.0, 0.3)
+    counts = {}
+    for k in (0.5, 2.0):
+        c = planner_config(MissionConfig(widen_k=k, depth=3, iterations=150))
+        planner = make_planner("bopomdp-continuous", c, np.random.default_rng(0), SEEDED)
+        counts[k] = len(planner.decide(gp, pose).candidates)
+    assert counts == {0.5: 6, 2.0: 24}  # floor(k sqrt(149)), as above
+    with pytest.raises(ConfigError, match="widen_k must be a positive number"):
+        MissionConfig(widen_k=0)
+    # A flight with --widen-k 2 repeats bit for bit, and its record holds the key.
+    flights = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert main(["fly", "--link", "kinematic", "--planner", "bopomdp-continuous",
+                     "--max-turn-deg", "90", "--discrete-turn-deg", "60", "--widen-k", "2",
+                     "--steps", "6", "--depth", "2", "--quiet", "--rerun", "off",
+                     "--out", str(out)]) == 0
+        flights.append((out / "steps.csv").read_text().splitlines())
+    assert json.loads((tmp_path / "a" / "run.json").read_text())["config"]["widen_k"] == 2.0
+    columns = flights[0][0].split(",")
+    keep = [i for i, c in enumerate(columns) if "time" not in c]  # wall times differ
+    assert [[r.split(",")[i] for i in keep] for r in flights[0]] == \
+        [[r.split(",")[i] for i in keep] for r in flights[1]]
+    capsys.readouterr()
+    assert main(["fly", "--link", "kinematic", "--widen-k", "-1", "--steps", "1",
+                 "--quiet", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bopomdp: error:") and "widen_k" in err and err.count("\n") == 1

@@ -58,6 +58,8 @@ BAD_VALUES = {
     # Past the default max_turn_deg (60) too: the discrete set cannot outreach the span.
     "discrete_turn_deg": st.one_of(st.floats(max_value=0.0), st.floats(60.001, 150.0),
                                    st.text(max_size=5)),
+    "widen_k": st.one_of(st.floats(max_value=0.0), st.text(max_size=5),
+                         st.sampled_from([float("nan"), float("inf")])),
     "unknown_key": st.integers(),
 }
 

@@ -86,7 +86,7 @@ def planner_config(config: MissionConfig) -> PlannerConfig:
     """The planner's share of the mission config."""
     return PlannerConfig(kappa=float(config.kappa), depth=int(config.depth),
                          iterations=int(config.iterations), sigma=config.sigma,
-                         units=config.reward_units,
+                         units=config.reward_units, widen_k=float(config.widen_k),
                          local_tol=LOCAL_TOL if config.belief == "local" else None)
 
 

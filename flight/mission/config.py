@@ -39,6 +39,7 @@ from flight.limits import (
     MAX_STEPS,
 )
 from planner.actions import MAX_TURN_DEG
+from planner.bo_mcts import ActionBO
 from planner.hyper import MEAN_MODELS
 from planner.kernels import KERNELS
 from planner.planners import PLANNERS
@@ -67,7 +68,7 @@ MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
 LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
                   "belief", "samples_per_action", "reward_points", "range_rate_hz",
-                  "max_turn_deg", "discrete_turn_deg")
+                  "max_turn_deg", "discrete_turn_deg", "widen_k")
 MAX_TURN = Rule(f"a number of degrees in (0, {MAX_TURN_DEG:g}]",
                 lambda v: is_number(v) and 0 < v <= MAX_TURN_DEG, float)
 
@@ -103,6 +104,10 @@ class MissionConfig:
         seed each node with this set's turns and widen by BO over the whole
         +-max_turn_deg; the discrete planners fly this set (max_turn_deg 90 with 60: a
         continuous tree seeded with the paper's five that proposes the wider turns itself).
+    widen_k: the continuous planners' progressive-widening coefficient k (> 0): a node
+        holds at most max(offered, floor(k sqrt N)) children after N visits (planner/
+        bo_mcts.py ActionBO; 0.5, the measured default: a larger k widens from fewer
+        visits). The discrete planners ignore it.
     margin: how far inside the terrain's edges samples must stay, metres (>= 0).
     kappa: exploration-exploitation weight of Eq. traj_val_belief (>= 0).
     depth: MCTS look-ahead in actions (> 0; the paper: 3).
@@ -150,6 +155,7 @@ class MissionConfig:
     range_rate_hz: float = setting(20.0, number(0, strict=True))
     max_turn_deg: float = setting(60.0, MAX_TURN)
     discrete_turn_deg: float | None = setting(None, optional(MAX_TURN))
+    widen_k: float = setting(ActionBO.widen_k, number(0, strict=True))
     margin: float = setting(0.1, number(0))
     kappa: float = setting(10.0, number(0))
     depth: int = setting(3, integer(1, high=MAX_DEPTH))
