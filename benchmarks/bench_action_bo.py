@@ -30,8 +30,8 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    bopomdp's time at 300 on the five, each pose planned by each in turn (the equal-time
    count of its experiments comes from here).
 7. The widening coefficient k on section 6's tree (+-90 seeded with the five), depth 4:
-   bopomdp-continuous with k = 1 at 110, 130 and 150 iterations and with k = 2 at 90,
-   110, 130 and 150, and k = 0.5 at 150 (section 6's count) for reference, as multiples
+   bopomdp-continuous with k = 1 at 90, 100 and 110 iterations and with k = 2 at 70, 80
+   and 90, and k = 0.5 at 150 (section 6's count) for reference, as multiples
    of bopomdp's time at 300 on the five, each pose planned by each in turn, with the
    root's children after the search (the equal-time counts of the k screen come from
    here).
@@ -248,7 +248,7 @@ def seeded_with_five() -> None:
 def widening_coefficient() -> None:
     from planner.planners import PlannerConfig, make_planner
 
-    counts = {1.0: (110, 130, 150), 2.0: (90, 110, 130, 150)}
+    counts = {1.0: (90, 100, 110), 2.0: (70, 80, 90)}
     print("7. depth 4, +-90 seeded with the five, widening k: bopomdp-continuous with "
           + "; ".join(f"k = {k:g} at {' / '.join(map(str, c))}" for k, c in counts.items())
           + " iterations (and k = 0.5 at 150), median time as a multiple of bopomdp's at "
