@@ -189,8 +189,37 @@ def proposal_share() -> None:
               f"{np.median(times[1]) / np.median(times[0]):.2f}x the time of 300")
 
 
-def wider_turns() -> None:
+def _spanning_90(five: ActionSet) -> ActionSet:
+    """The five offered, the continuous turn spanning +-90 degrees (sections 6 and 7)."""
+    widest = float(np.radians(90.0))
+    return ActionSet(turns=five.turns, bounds=five.bounds, margin=five.margin,
+                     turn_span=(-widest, widest))
+
+
+def _decide_all(gp, poses, planners) -> list[list]:
+    """Each pose planned by each planner in turn (after one warm-up decision each), so the
+    machine's load falls on all alike: decisions[pose][planner]."""
+    for p in planners:
+        p.decide(gp, poses[0])
+    return [[p.decide(gp, q) for p in planners] for q in poses]
+
+
+def _median_times(decisions: list[list]) -> np.ndarray:
+    """Each planner's median planning time (s) over the poses of _decide_all."""
+    return np.median([[d.planning_time_s for d in row] for row in decisions], axis=0)
+
+
+def _depth4_times(gp, poses, runs) -> np.ndarray:
+    """The median planning time (s) of each (planner name, iterations, action set) of
+    `runs` at depth 4, each planner seeded alike (sections 5 and 6)."""
     from planner.planners import PlannerConfig, make_planner
+
+    planners = [make_planner(name, PlannerConfig(depth=4, iterations=it),
+                             np.random.default_rng(1), actions) for name, it, actions in runs]
+    return _median_times(_decide_all(gp, poses, planners))
+
+
+def wider_turns() -> None:
 
     discrete, continuous = (80, 100, 120, 300), (60, 75, 90, 180)
     for degrees in (90, 120):
@@ -203,13 +232,7 @@ def wider_turns() -> None:
             poses = _poses(five, poses)
             runs = ([("bopomdp", 300, five)] + [("bopomdp", it, wide) for it in discrete]
                     + [("bopomdp-continuous", it, wide) for it in continuous])
-            planners = [make_planner(name, PlannerConfig(depth=4, iterations=it),
-                                     np.random.default_rng(1), actions)
-                        for name, it, actions in runs]
-            for p in planners:
-                p.decide(gp, poses[0])  # warm-up
-            t = np.median([[p.decide(gp, q).planning_time_s for p in planners] for q in poses],
-                          axis=0)
+            t = _depth4_times(gp, poses, runs)
             r = t[1:] / t[0]
             print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; on the wider set "
                   + " / ".join(f"{x:.2f}x" for x in r[:len(discrete)]) + "; continuous "
@@ -217,7 +240,6 @@ def wider_turns() -> None:
 
 
 def seeded_with_five() -> None:
-    from planner.planners import PlannerConfig, make_planner
 
     counts = (130, 150, 165, 180)
     print(f"6. depth 4, the continuous turn over +-90 degrees seeded with the five: "
@@ -225,20 +247,12 @@ def seeded_with_five() -> None:
           f"seeded with the seven), median time as a multiple of bopomdp's at 300 on the five")
     for n in (50, 200, 400):
         gp, five, poses = mission_belief(n, np.random.default_rng(n))
-        widest = float(np.radians(90.0))
-        seeded = ActionSet(turns=five.turns, bounds=five.bounds, margin=five.margin,
-                           turn_span=(-widest, widest))
+        seeded = _spanning_90(five)
         seven = ActionSet(turns=turns_up_to(90.0), bounds=five.bounds, margin=five.margin)
         poses = _poses(five, poses)
         runs = ([("bopomdp", 300, five)] + [("bopomdp-continuous", it, seeded) for it in counts]
                 + [("bopomdp-continuous", 75, seven)])
-        planners = [make_planner(name, PlannerConfig(depth=4, iterations=it),
-                                 np.random.default_rng(1), actions)
-                    for name, it, actions in runs]
-        for p in planners:
-            p.decide(gp, poses[0])  # warm-up
-        t = np.median([[p.decide(gp, q).planning_time_s for p in planners] for q in poses],
-                      axis=0)
+        t = _depth4_times(gp, poses, runs)
         r = t[1:] / t[0]
         print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; seeded with the five "
               + " / ".join(f"{x:.2f}x" for x in r[:-1]) + f"; seeded with the seven "
@@ -256,19 +270,15 @@ def widening_coefficient() -> None:
     runs = [(0.5, 150)] + [(k, it) for k, c in counts.items() for it in c]
     for n in (50, 200, 400):
         gp, five, poses = mission_belief(n, np.random.default_rng(n))
-        widest = float(np.radians(90.0))
-        seeded = ActionSet(turns=five.turns, bounds=five.bounds, margin=five.margin,
-                           turn_span=(-widest, widest))
+        seeded = _spanning_90(five)
         poses = _poses(five, poses)
         planners = [make_planner("bopomdp", PlannerConfig(depth=4, iterations=300),
                                  np.random.default_rng(1), five)]
         planners += [make_planner("bopomdp-continuous",
                                   PlannerConfig(depth=4, iterations=it, widen_k=k),
                                   np.random.default_rng(1), seeded) for k, it in runs]
-        for p in planners:
-            p.decide(gp, poses[0])  # warm-up
-        decisions = [[p.decide(gp, q) for p in planners] for q in poses]
-        t = np.median([[d.planning_time_s for d in row] for row in decisions], axis=0)
+        decisions = _decide_all(gp, poses, planners)
+        t = _median_times(decisions)
         children = np.mean([[len(d.candidates) for d in row] for row in decisions], axis=0)
         r = t[1:] / t[0]
         print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; "

@@ -305,7 +305,6 @@ def test_the_mission_widens_the_turns_to_max_turn_deg(tmp_path):
 
 
 def test_the_mission_seeds_the_continuous_turn_with_discrete_turn_deg(tmp_path, capsys):
-    import json
 
     from flight.cli import main
     from flight.config import ConfigError
@@ -325,20 +324,8 @@ def test_the_mission_seeds_the_continuous_turn_with_discrete_turn_deg(tmp_path, 
     with pytest.raises(ConfigError, match="discrete_turn_deg 90 must be at most max_turn_deg 60"):
         MissionConfig(discrete_turn_deg=90)
     # Seeded flights repeat bit for bit, and every step turns within +-90 (or turns back).
-    flights = []
-    for name in ("a", "b"):
-        out = tmp_path / name
-        assert main(["fly", "--link", "kinematic", "--planner", "bopomdp-continuous",
-                     "--max-turn-deg", "90", "--discrete-turn-deg", "60", "--steps", "6",
-                     "--depth", "2", "--quiet", "--rerun", "off",
-                     "--out", str(out)]) == 0
-        flights.append((out / "steps.csv").read_text().splitlines())
-    config = json.loads((tmp_path / "a" / "run.json").read_text())["config"]
+    config = _flies_twice_alike(tmp_path)
     assert (config["max_turn_deg"], config["discrete_turn_deg"]) == (90.0, 60.0)
-    columns = flights[0][0].split(",")
-    keep = [i for i, c in enumerate(columns) if "time" not in c]  # wall times differ
-    assert [[r.split(",")[i] for i in keep] for r in flights[0]] == \
-        [[r.split(",")[i] for i in keep] for r in flights[1]]
     heading = np.loadtxt(tmp_path / "a" / "steps.csv", delimiter=",", skiprows=1, usecols=7)
     turns = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(heading)))))
     assert np.all((turns <= 90 + 1e-6) | np.isclose(turns, 171, atol=1e-6))
@@ -349,6 +336,29 @@ def test_the_mission_seeds_the_continuous_turn_with_discrete_turn_deg(tmp_path, 
     err = capsys.readouterr().err
     assert err.startswith("bopomdp: error:") and "discrete_turn_deg" in err
     assert err.count("\n") == 1
+
+
+def _flies_twice_alike(tmp_path, *flags: str) -> dict:
+    """Fly bopomdp-continuous over +-90 seeded with the five (6 kinematic steps, depth 2,
+    `flags` added) into tmp_path/a and tmp_path/b; assert their steps.csv agree but for wall
+    times; the recorded mission config."""
+    import json
+
+    from flight.cli import main
+
+    flights = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert main(["fly", "--link", "kinematic", "--planner", "bopomdp-continuous",
+                     "--max-turn-deg", "90", "--discrete-turn-deg", "60", *flags,
+                     "--steps", "6", "--depth", "2", "--quiet", "--rerun", "off",
+                     "--out", str(out)]) == 0
+        flights.append((out / "steps.csv").read_text().splitlines())
+    columns = flights[0][0].split(",")
+    keep = [i for i, c in enumerate(columns) if "time" not in c]  # wall times differ
+    assert [[r.split(",")[i] for i in keep] for r in flights[0]] == \
+        [[r.split(",")[i] for i in keep] for r in flights[1]]
+    return json.loads((tmp_path / "a" / "run.json").read_text())["config"]
 
 
 @pytest.mark.parametrize("k", [0.5, 1.0, 2.0])
@@ -367,7 +377,6 @@ def test_a_larger_widen_k_widens_earlier(k):
 
 
 def test_the_mission_widen_k_reaches_the_tree_and_its_flights_repeat(tmp_path, capsys):
-    import json
 
     from flight.cli import main
     from flight.config import ConfigError
@@ -386,19 +395,7 @@ def test_the_mission_widen_k_reaches_the_tree_and_its_flights_repeat(tmp_path, c
     with pytest.raises(ConfigError, match="widen_k must be a positive number"):
         MissionConfig(widen_k=0)
     # A flight with --widen-k 2 repeats bit for bit, and its record holds the key.
-    flights = []
-    for name in ("a", "b"):
-        out = tmp_path / name
-        assert main(["fly", "--link", "kinematic", "--planner", "bopomdp-continuous",
-                     "--max-turn-deg", "90", "--discrete-turn-deg", "60", "--widen-k", "2",
-                     "--steps", "6", "--depth", "2", "--quiet", "--rerun", "off",
-                     "--out", str(out)]) == 0
-        flights.append((out / "steps.csv").read_text().splitlines())
-    assert json.loads((tmp_path / "a" / "run.json").read_text())["config"]["widen_k"] == 2.0
-    columns = flights[0][0].split(",")
-    keep = [i for i, c in enumerate(columns) if "time" not in c]  # wall times differ
-    assert [[r.split(",")[i] for i in keep] for r in flights[0]] == \
-        [[r.split(",")[i] for i in keep] for r in flights[1]]
+    assert _flies_twice_alike(tmp_path, "--widen-k", "2")["widen_k"] == 2.0
     capsys.readouterr()
     assert main(["fly", "--link", "kinematic", "--widen-k", "-1", "--steps", "1",
                  "--quiet", "--out", str(tmp_path / "bad")]) == 2
