@@ -179,8 +179,12 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int, guard_s: float | 
     """Run `bopomdp ARGV` in a child and SIGKILL it once `log` holds `rows` records by
     `count` (CSV data rows unless told; the event: the logged record; guard_s, if given,
     fails a child that never gets there, against a hang only). Fails unless the child died
-    of the SIGKILL, not of finishing first. The child has a session of its own, and whatever
-    of it is left after the kill (an experiment's pool workers) is killed with it."""
+    of the SIGKILL, not of finishing first. The child has a session of its own and the
+    SIGKILL goes to all of it at once (the command and the workers it started, as a crash of
+    the machine takes them): a worker that outlived its driver for a moment (its lifeline
+    checks every CHECK_S when PR_SET_PDEATHSIG cannot serve) could otherwise log further
+    rows after the event, the flight the kill was to cut short finished (tests/test_orphans.py
+    checks that workers die with their driver)."""
     proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *argv], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
@@ -190,7 +194,7 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int, guard_s: float | 
             assert proc.poll() is None, proc.stderr.read().decode()
             assert deadline is None or time.monotonic() < deadline, f"{log} never got {rows} rows"
             time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
