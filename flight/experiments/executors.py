@@ -267,6 +267,13 @@ class LocalExecutor:
             proc.terminate()
         for proc in workers:
             proc.join(WORKER_STOP_S)
+        # The pool's manager thread closes its wakeup pipe as it ends; interpreter exit
+        # writes to that pipe without its lock (concurrent.futures' _python_exit, CPython
+        # 3.11), and raced with the close it printed an "Exception ignored ... Bad file
+        # descriptor" traceback after an interrupted experiment. Let the thread end first.
+        manager = getattr(pool, "_executor_manager_thread", None)
+        if manager is not None:
+            manager.join(WORKER_STOP_S)
 
 
 # --- Ray ---------------------------------------------------------------------------------------
