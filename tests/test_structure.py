@@ -19,7 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("planner", "vehicle", "twin", "flight")
 SCRIPTS = ("tests", "benchmarks", "examples", "docs")
 # Public despite the underscore: the standard library's documented os._exit.
-PRIVATE_ALLOWED = {("os", "_exit")}
+# os._exit: the documented exit without clean-up; the pool's manager thread: joined on
+# cancel against a CPython 3.11 exit race (flight/experiments/executors.py).
+PRIVATE_ALLOWED = {("os", "_exit"), ("pool", "_executor_manager_thread")}
 LAYERS = {"planner": set(), "vehicle": {"planner"}, "twin": {"planner", "vehicle"},
           "flight": {"planner", "vehicle", "twin"}}
 # Within flight: who may import whom (links are the bottom; cli the top).

@@ -262,16 +262,17 @@ class LocalExecutor:
             return
         pool, self._pool = self._pool, None
         workers, self._workers = self._workers, set()
+        # The pool's manager thread closes its wakeup pipe as it ends; interpreter exit
+        # writes to that pipe without the lock it is closed under (CPython 3.11's
+        # concurrent.futures _python_exit), and raced with the close it printed an
+        # "Exception ignored ... Bad file descriptor" traceback after an interrupted
+        # experiment. So the thread is let end below; shutdown() forgets it, so take it now.
+        manager = pool._executor_manager_thread  # None before the first submit
         pool.shutdown(wait=False, cancel_futures=True)
         for proc in workers:
             proc.terminate()
         for proc in workers:
             proc.join(WORKER_STOP_S)
-        # The pool's manager thread closes its wakeup pipe as it ends; interpreter exit
-        # writes to that pipe without its lock (concurrent.futures' _python_exit, CPython
-        # 3.11), and raced with the close it printed an "Exception ignored ... Bad file
-        # descriptor" traceback after an interrupted experiment. Let the thread end first.
-        manager = getattr(pool, "_executor_manager_thread", None)
         if manager is not None:
             manager.join(WORKER_STOP_S)
 
