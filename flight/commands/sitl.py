@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import socket
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import numpy as np
 
 from flight.config import ConfigError
 from flight.mission.streams import terrain_stream
+from flight.output.durable import can_write_file
 from twin.models.terrain_gen import make_terrain
 from twin.sitl.autopilot import AUTOPILOTS
 from twin.sitl.link_faults import RANGE_FAULTS, LinkFaults
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace, signing_key: bytes | None) -> int:
         raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
     if args.stats:  # checked now, not when it is written at the end of a long session
         where = Path(args.stats)
-        if where.is_dir() or not where.parent.is_dir() or not os.access(where.parent, os.W_OK):
+        if not can_write_file(where):
             raise ConfigError(f"--stats {args.stats}: not a file that can be written (its "
                               f"folder must exist)")
     start = None

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import errno
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from flight.mission.config import MissionConfig
 from flight.mission.defence import DefenceConfig
 from flight.mission.loop import OBSERVATIONS_FILE, STEPS_FILE, run_mission
 from flight.mission.streams import learning_stream, mission_streams, planner_index
+from flight.output.durable import can_write_file
 from flight.output.progress import Progress
 from twin.faults import FaultSpec, parse_fault
 from twin.sim import SimDivergence
@@ -268,7 +268,7 @@ def doc_text(path: Path) -> str:
     so that a bad --doc is refused at once, not after an hour of flights: ValueError unless
     it can be read and written and has the campaign markers."""
     begin, end = DOC_BEGIN, DOC_END
-    if path.is_dir() or not path.parent.is_dir() or not os.access(path.parent, os.W_OK):
+    if not can_write_file(path):
         raise ValueError(f"--doc {path}: not a file that can be written (its folder must "
                          f"exist)")
     try:

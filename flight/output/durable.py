@@ -97,6 +97,14 @@ def read_json_lines(path: Path, check, what: str) -> list[dict[str, Any]]:
     return records
 
 
+def can_write_file(path: str | Path) -> bool:
+    """Whether a file could be created or replaced at `path`: not a folder, in an existing
+    folder this process may write into (checked before long work whose end writes it)."""
+    path = Path(path)
+    return (not path.is_dir() and path.parent.is_dir()
+            and os.access(path.parent, os.W_OK))
+
+
 def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write a whole file via a temporary sibling and a rename (never half-written)."""
     path = Path(path)

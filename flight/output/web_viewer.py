@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flight.output.durable import write_atomic
+from flight.output.durable import can_write_file, write_atomic
 from flight.output.recorder import viewer_executable
 
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome")
@@ -246,7 +246,7 @@ def screenshot(paths: list[Path], out: Path) -> np.ndarray:
     the picture as RGB. Refuses an unwritable `out`, or a missing browser, before the minute
     the viewer takes."""
     out = Path(out)
-    if out.is_dir() or not out.parent.is_dir() or not os.access(out.parent, os.W_OK):
+    if not can_write_file(out):
         raise ViewerError(f"cannot write the screenshot to {out}: "
                           f"{'a folder' if out.is_dir() else 'no writable folder'} there")
     _browser()
