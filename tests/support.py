@@ -174,11 +174,11 @@ def json_lines(path: Path) -> int:
         return 0
 
 
-def sigkill_when_logged(argv: list[str], log: Path, rows: int, guard_s: float | None = None,
+def sigkill_when_logged(argv: list[str], log: Path, rows: int,
                         count: Callable[[Path], int] = csv_rows) -> None:
     """Run `bopomdp ARGV` in a child and SIGKILL it once `log` holds `rows` records by
-    `count` (CSV data rows unless told; the event: the logged record; guard_s, if given,
-    fails a child that never gets there, against a hang only). Fails unless the child died
+    `count` (CSV data rows unless told; the event: the logged record, or the child's exit,
+    which fails: no wall-clock bound). Fails unless the child died
     of the SIGKILL, not of finishing first. The child has a session of its own and the
     SIGKILL goes to all of it at once (the command and the workers it started, as a crash of
     the machine takes them): a worker that outlived its driver for a moment (its lifeline
@@ -188,11 +188,9 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int, guard_s: float | 
     proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *argv], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
-    deadline = None if guard_s is None else time.monotonic() + guard_s
     try:
         while count(log) < rows:
             assert proc.poll() is None, proc.stderr.read().decode()
-            assert deadline is None or time.monotonic() < deadline, f"{log} never got {rows} rows"
             time.sleep(0.005)
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)

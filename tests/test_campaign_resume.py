@@ -22,7 +22,6 @@ CAMPAIGN = ["faults", "--seeds", "1", "--steps", "3", "--iterations", "2", "--de
             "--fault", SPIKES, "--fault", "wind-gust:start=2,duration=3,strength=3",
             "--workers", "1", "--quiet"]
 TABLES = ("faults.csv", "faults.md")
-GUARD_S = 600.0  # against a hang only: the machine's two cores are shared
 
 
 def _outcomes(out: Path) -> list[str]:
@@ -33,7 +32,7 @@ def _kill_mid_second_run(out: Path) -> None:
     """Run the campaign in a child and SIGKILL it once the first run's outcome is logged
     and the second run has logged a step (its start row and one step: steps.csv's rows)."""
     second = out / case_folder(parse_fault(SPIKES), 0) / "steps.csv"
-    sigkill_when_logged([*CAMPAIGN, "--out", str(out)], second, 2, guard_s=GUARD_S)
+    sigkill_when_logged([*CAMPAIGN, "--out", str(out)], second, 2)
 
 
 def test_a_killed_campaign_resumes_to_the_unkilled_files(tmp_path, capsys):

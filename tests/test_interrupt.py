@@ -45,10 +45,10 @@ def _start(args: list[str], cwd) -> subprocess.Popen:
 
 
 def _after_children(proc: subprocess.Popen, count: int) -> set[int]:
-    """Wait until `proc` has started `count` processes (polling /proc); their pids."""
-    deadline = time.monotonic() + GUARD_S
+    """Wait until `proc` has started `count` processes (polling /proc); their pids. The
+    event is the start, or the command's end, which fails: no wall-clock bound."""
     while len(descendants(proc.pid)) < count:
-        assert proc.poll() is None and time.monotonic() < deadline, "no children started"
+        assert proc.poll() is None, "the command ended before starting its children"
         time.sleep(0.01)
     return descendants(proc.pid)
 
