@@ -70,6 +70,14 @@ def sitl_process(*args: str) -> Iterator[int]:
     """`bopomdp sitl` with `args` on a free UDP port, in a subprocess; yields the port once
     the vehicle listens (its first output line says so: no wall-clock guess of its start-up
     on a loaded machine), and stops it (SIGTERM, checked) at the end of the block."""
+    with sitl_vehicle(*args) as (port, _):
+        yield port
+
+
+@contextlib.contextmanager
+def sitl_vehicle(*args: str) -> Iterator[tuple[int, subprocess.Popen]]:
+    """sitl_process's vehicle, yielded with its process (port, Popen): for a test that must
+    tell a dead vehicle from a quiet one."""
     port = free_udp_port()
     proc = subprocess.Popen([sys.executable, "-m", "flight.cli", "sitl", "--port", str(port),
                              *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -77,7 +85,7 @@ def sitl_process(*args: str) -> Iterator[int]:
     try:
         line = proc.stdout.readline()
         assert line.startswith("sitl: "), f"the sitl did not start: {line}{proc.stdout.read()}"
-        yield port
+        yield port, proc
     finally:
         stopped = stop_vehicle(proc)
         proc.stdout.close()

@@ -17,7 +17,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from tests.support import sitl_process  # noqa: E402
+from tests.support import sitl_vehicle  # noqa: E402
 
 TARGET_DOWN_M = -2.0  # NED z of the setpoint: 2 m above the take-off point
 STREAM_S = 0.05  # offb_node streams at 20 Hz
@@ -25,7 +25,6 @@ MAX_POSITIONS = 1500  # 60 s of the vehicle's time
 # The heartbeat is 1 Hz of wall time, 125 positions apart at --speed 5: a mode or arming
 # change shows within HEARTBEAT_POSITIONS (four heartbeats).
 HEARTBEAT_POSITIONS = 500
-DEAD_S = 60.0
 POSITION_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
                  | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
                  | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
@@ -38,7 +37,8 @@ POSITION_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
 class Companion:
     """A companion computer's loop: a setpoint every STREAM_S while it reads telemetry."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, vehicle) -> None:
+        self.vehicle = vehicle  # the sitl's process: its death, not a silence, fails a wait
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255,
                                                source_component=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.next_sp = 0.0
@@ -66,14 +66,11 @@ class Companion:
 
     def until(self, done, what: str, limit: int = MAX_POSITIONS) -> None:
         """Stream until done() is true; fail after `limit` more positions, or if the vehicle
-        goes silent (DEAD_S without a position: it died, not a slow machine)."""
+        dies (its process exits: not a wall-clock silence, which a slow machine makes)."""
         end = self.positions + limit
-        heard, count = time.monotonic(), self.positions
         while not done():
             assert self.positions < end, f"{what}: not within {limit} positions"
-            if self.positions != count:
-                heard, count = time.monotonic(), self.positions
-            assert time.monotonic() - heard < DEAD_S, f"{what}: the vehicle went silent"
+            assert self.vehicle.poll() is None, f"{what}: the vehicle's process died"
             self.pump()
 
     def command(self, command: int, *params: float) -> int:
@@ -119,8 +116,8 @@ def _take_off(c: Companion, order: str) -> None:
 
 
 def test_offboard_takeoff_in_either_order_then_land_and_disarm():
-    with sitl_process("--speed", "5", "--start", "0,0") as port:
-        c = Companion(port)
+    with sitl_vehicle("--speed", "5", "--start", "0,0") as (port, vehicle):
+        c = Companion(port, vehicle)
         try:
             c.until(lambda: c.heartbeat() is not None, "heartbeat", HEARTBEAT_POSITIONS)
             # On the ground z is 0: the local origin is where the vehicle stood at boot.
