@@ -3,8 +3,8 @@
 main() in flight.cli catches KeyboardInterrupt around each command; `quiet_interrupt`
 covers what comes before it, the command's imports (numpy, scipy, MuJoCo: seconds on a
 loaded machine), where a Ctrl-C used to print the import's whole traceback. The command's
-child processes ignore SIGINT from birth (flight.lifeline.sigint_ignored), so theirs print
-nothing either.
+child processes ignore SIGINT from birth (flight.lifeline.sigint_ignored and
+ignore_ctrl_c), so theirs print nothing either.
 """
 
 from __future__ import annotations

@@ -9,8 +9,9 @@ dependency: prctl(2) through ctypes, and the parent's pid.
   its main thread (`from_main_thread`), and it does not exist off Linux.
 - `parent_gone(parent_pid)`: for a child with a loop of its own (the setpoint worker),
   which must do something first (land the vehicle) rather than be killed.
-- `sigint_ignored()`: children started in it ignore Ctrl-C; the parent handles it, a
-  Ctrl-C during the start included (held, then delivered).
+- `sigint_ignored()` and `ignore_ctrl_c()`: children started in the one, calling the other
+  first, ignore Ctrl-C; the parent handles it, a Ctrl-C during the start included (held,
+  then delivered).
 
 The rerun recorder needs neither: it reads its parent's pipe, whose end closing is its
 parent's death, and it then finishes its file (flight.output.rerun_logger). The resource
@@ -73,19 +74,22 @@ def started_from_main_thread() -> bool:
 
 @contextlib.contextmanager
 def sigint_ignored() -> Iterator[None]:
-    """Start child processes inside this block: they begin with SIGINT ignored (a
-    disposition exec keeps, and Python then installs no KeyboardInterrupt handler) and
-    blocked, so that a Ctrl-C at the terminal, which reaches the whole process group, is
-    the parent's alone to handle, even during the children's start-up.
+    """Start child processes inside this block, each calling `ignore_ctrl_c()` first thing:
+    a Ctrl-C at the terminal, which reaches the whole process group, is then the parent's
+    alone to handle, even during the children's start-up.
 
-    The parent ignores SIGINT for the block's length too (its children inherit that), but
-    with SIGINT blocked first: a Ctrl-C meanwhile stays pending (Linux never discards a
-    blocked signal, even an ignored one) and is delivered to the parent's own handler when
-    the block ends, so a single Ctrl-C always ends the command. multiprocessing's resource
-    tracker unblocks SIGINT after starting itself (on the first spawned process), which
-    would drop a pending one: it is started before the block, where its own guard holds a
-    Ctrl-C for the parent's handler. Main thread only (signal.signal's rule); elsewhere
-    the block does nothing."""
+    The block holds SIGINT blocked and changes nothing else: a Ctrl-C meanwhile stays
+    pending in the parent and reaches its own handler when the block ends, so a single
+    Ctrl-C always ends the command. The children inherit the mask (fork and exec keep it),
+    so a Ctrl-C during their start stays pending in them too, until ignore_ctrl_c() sets
+    SIG_IGN, which discards it. The parent must never set SIG_IGN itself, not even blocked:
+    POSIX discards a pending signal whose action becomes SIG_IGN, so a Ctrl-C in the
+    instant between blocking and ignoring was lost and the command flew on (seen once in
+    test_interrupt). multiprocessing's resource tracker unblocks SIGINT after starting
+    itself (on the first spawned process), which would end the block early: it is started
+    before the block, where its own guard holds a Ctrl-C for the parent's handler. Main
+    thread only (a signal mask is per thread; Ctrl-C goes to the main thread's handler);
+    elsewhere the block does nothing."""
     if not started_from_main_thread():
         yield
         return
@@ -94,10 +98,13 @@ def sigint_ignored() -> Iterator[None]:
     resource_tracker.ensure_running()
     mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            yield
-        finally:
-            signal.signal(signal.SIGINT, previous)
+        yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held Ctrl-C is delivered now
+
+
+def ignore_ctrl_c() -> None:
+    """First thing in a child started inside sigint_ignored(): ignore SIGINT, which drops a
+    Ctrl-C held since the start (the parent handles it). SIGINT stays blocked, as the
+    child inherited it: ignored either way."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -29,8 +29,9 @@ from flight.lifeline import sigint_ignored
 ENV = "BOPOMDP_REAPER_TOKEN"
 DISARM = b"disarm\n"
 
-# The reaper: stdlib only, so it starts in milliseconds. It ignores Ctrl-C (the driver's to
-# handle: a Ctrl-C'd driver shuts Ray down and disarms it).
+# The reaper: stdlib only, so it starts in milliseconds. It ignores Ctrl-C first thing, as
+# flight.lifeline.ignore_ctrl_c does (the driver's to handle: a Ctrl-C'd driver shuts Ray
+# down and disarms it).
 REAPER = r"""
 import os, select, signal, sys, time
 signal.signal(signal.SIGINT, signal.SIG_IGN)

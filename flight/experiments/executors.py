@@ -42,7 +42,12 @@ from typing import Any, Protocol
 from flight.config import ConfigError, integer, one_of, optional, setting, validate
 from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
-from flight.lifeline import die_with_parent, sigint_ignored, started_from_main_thread
+from flight.lifeline import (
+    die_with_parent,
+    ignore_ctrl_c,
+    sigint_ignored,
+    started_from_main_thread,
+)
 from flight.limits import MAX_RETRIES, MAX_WORKERS
 from flight.reaper import Reaper
 
@@ -153,8 +158,9 @@ def limit_threads() -> None:
 
 
 def init_worker(parent_pid: int, from_main_thread: bool) -> None:
-    """A pool worker's start: die with the driver (flight.lifeline: a SIGKILLed driver
-    leaves no worker behind), one BLAS thread."""
+    """A pool worker's start: ignore Ctrl-C (the driver's), die with the driver
+    (flight.lifeline: a SIGKILLed driver leaves no worker behind), one BLAS thread."""
+    ignore_ctrl_c()
     die_with_parent(parent_pid, from_main_thread)
     limit_threads()
 

@@ -40,6 +40,7 @@ import time
 
 import numpy as np
 
+from flight.lifeline import ignore_ctrl_c
 from flight.output.sink_watch import PipeFile, probe_viewer
 from flight.output.viewer_layout import SCALARS, Area, blueprint, series_colour
 from twin.models.terrain_gen import grid_mesh
@@ -356,7 +357,7 @@ def child_main(inbox, status) -> None:
         os._exit(1)  # rerun's flush and disconnect would wait on the dead sink
 
     stop = []
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    ignore_ctrl_c()  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
     os.environ.setdefault("RUST_LOG", "off")
     import rerun  # noqa: F401  (the imports the logger's first calls need, done up front)

@@ -28,13 +28,12 @@ import math
 import multiprocessing as mp
 import queue
 import select
-import signal
 import time
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from flight.lifeline import parent_gone
+from flight.lifeline import ignore_ctrl_c, parent_gone
 from flight.links.failsafe import Geofence, Watchdog
 from flight.links.mavlink.clock import VehicleClock
 from flight.links.mavlink.setpoints import (
@@ -62,7 +61,7 @@ def run_worker(device: str, baud: int | None, signing_key: bytes | None, fence: 
                inbox: mp.Queue, outbox: mp.Queue, mission_pid: int | None = None) -> None:
     """The worker process's entry point (see the module docstring). mission_pid: the
     mission's process; once it is gone the worker lands the vehicle and exits."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the mission's: it lands
+    ignore_ctrl_c()  # Ctrl-C is the mission's: it lands
     try:
         conn = open_connection(device, baud, GCS_SYSTEM, GCS_COMPONENT, signing_key)
     except Exception as exc:  # socket errors, bad device: reported as one line
