@@ -30,6 +30,7 @@ from twin.rangefinder import (
     PRESETS,
     RangefinderConfig,
     RangeReading,
+    SensorNoise,
     apply_sensor_model,
     cone_directions,
 )
@@ -180,7 +181,9 @@ class ReferenceFlight:
     the exact distance along the axis ray (n,) m, NaN on a miss; tracking_sq_error, the
     squared distance of the true position from the reference at each tick, m^2 (K,);
     estimate_error_end, |estimate - truth| at the end, m. duration: sim s flown. trace: the
-    pose trace (None when trace_rate is 0).
+    pose trace (None when trace_rate is 0). stopped: a reading under fly_reference's
+    stop_below ended the flight early (the last reading is that one; the rows of the ticks
+    and readings not flown are absent).
     """
 
     t: np.ndarray
@@ -196,6 +199,7 @@ class ReferenceFlight:
     estimate_error_end: float
     duration: float
     trace: PoseTrace | None
+    stopped: bool = False
 
 
 class Quadrotor:
@@ -367,13 +371,24 @@ class Quadrotor:
                                   self.range_rng)
 
     def fly_reference(self, ref: Reference, sample_ticks: np.ndarray,
-                      sample_offsets: np.ndarray) -> ReferenceFlight:
+                      sample_offsets: np.ndarray, stop_below: float = 0.0) -> ReferenceFlight:
         """Fly every row of `ref`, one per control tick; fire the sensor at control tick
-        sample_ticks[i] plus sample_offsets[i] physics steps, for each reading i."""
+        sample_ticks[i] plus sample_offsets[i] physics steps, for each reading i.
+
+        Each reading is modelled as it is taken (noise, limits, dropouts, then the range
+        faults), as the autopilot would see it; the first valid one under `stop_below` m
+        (0: never) stops the flight at the end of its control tick (`stopped`), the rest of
+        `ref` not flown: the caller's minimum-height failsafe (flight.links.twin)."""
         sim, est = self.sim, self.estimator
         data = sim.data
+        c = self.config
         n_s = len(sample_ticks)
+        # Every reading's draws at once, as apply_sensor_model takes them, so a flight the
+        # check does not stop is bit for bit the same as one modelled after the loop.
+        noise = SensorNoise.draw(n_s, c.rangefinder, self.range_rng)
         dists = np.full((n_s, len(self.rays)), -1.0)
+        rng_m = np.full(n_s, np.nan)
+        valid = np.zeros(n_s, dtype=bool)
         t_s = np.zeros(n_s)
         p_est = np.zeros((n_s, 3))
         p_cov = np.zeros((n_s, 3, 3))
@@ -383,13 +398,13 @@ class Quadrotor:
         axis_true = np.zeros((n_s, 3))
         err2 = np.zeros(len(ref.t))
         t_start = sim.time
-        c = self.config
         every = (max(1, int(round(c.control_rate / c.trace_rate))) if c.trace_rate > 0 else 0)
         trace: dict[str, list] = {"t": [], "est_pos": [], "est_quat": [], "true_pos": [],
                                   "true_quat": []}
         fire: dict[int, list[tuple[int, int]]] = {}
         for i, (k, off) in enumerate(zip(sample_ticks, sample_offsets, strict=True)):
             fire.setdefault(int(k), []).append((int(off), i))
+        n_ticks, n_read, stopped = len(ref.t), n_s, False
         for k in range(len(ref.t)):
             err = data.qpos[:3] - ref.position[k]
             err2[k] = err @ err
@@ -416,21 +431,37 @@ class Quadrotor:
                 p_est[i] = est.x[:3] + est.x[3:] * (sim.time - est.t)
                 p_cov[i] = est.P[:3, :3]
                 r_est[i] = self.rotation_estimate
+                reading = self._model_reading(noise, dists, t_s, i)
+                rng_m[i], valid[i] = reading.range_m[0], reading.valid[0]
+                if valid[i] and rng_m[i] < stop_below:
+                    stopped, n_read = True, i + 1
+                    break
             sim.step(ctrl, self.nstep - done)
-        reading = apply_sensor_model(dists, c.rangefinder, self.range_rng)
-        if self.faults is not None:  # fault injection: dropouts, spikes, a stuck sensor
-            reading = self.faults.apply_range(t_s, reading, c.rangefinder)
+            if stopped:
+                n_ticks = k + 1
+                break
         traced = (PoseTrace(*(np.array(trace[key]) for key in
                               ("t", "est_pos", "est_quat", "true_pos", "true_quat")))
                   if every else None)
+        r = slice(0, n_read)
         return ReferenceFlight(
-            t=t_s, reading=reading, est_position=p_est, est_covariance=p_cov,
-            est_rotation=r_est, true_position=p_true, true_sensor_origin=site_true,
-            true_sensor_axis=axis_true,
-            true_range=np.where(dists[:, 0] >= 0, dists[:, 0], np.nan),
-            tracking_sq_error=err2,
+            t=t_s[r], reading=RangeReading(rng_m[r], valid[r]), est_position=p_est[r],
+            est_covariance=p_cov[r], est_rotation=r_est[r], true_position=p_true[r],
+            true_sensor_origin=site_true[r], true_sensor_axis=axis_true[r],
+            true_range=np.where(dists[r, 0] >= 0, dists[r, 0], np.nan),
+            tracking_sq_error=err2[:n_ticks],
             estimate_error_end=float(np.linalg.norm(est.x[:3] - data.qpos[:3])),
-            duration=float(sim.time - t_start), trace=traced)
+            duration=float(sim.time - t_start), trace=traced, stopped=stopped)
+
+    def _model_reading(self, noise: SensorNoise, dists: np.ndarray, t_s: np.ndarray,
+                       i: int) -> RangeReading:
+        """Reading i of a flight as the sensor reports it: its ray distances through the
+        sensor model (its pre-drawn noise), then the range faults (shape (1,))."""
+        c = self.config
+        reading = noise.apply(dists[i:i + 1], c.rangefinder, slice(i, i + 1))
+        if self.faults is not None:  # fault injection: dropouts, spikes, a stuck sensor
+            reading = self.faults.apply_range(t_s[i:i + 1], reading, c.rangefinder)
+        return reading
 
 
 class _Timed:

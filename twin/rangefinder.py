@@ -114,11 +114,34 @@ def apply_sensor_model(distances: np.ndarray, config: RangefinderConfig,
     The same number of draws is taken whatever the distances (one normal and one uniform
     per reading), so a seed gives the same noise sequence on any terrain.
     """
-    exact = nearest_hit(np.atleast_2d(distances))
-    n = len(exact)
-    noise = rng.standard_normal(n) * config.sigma
-    lost = rng.random(n) < config.dropout
-    measured = exact + noise
-    valid = (np.isfinite(measured) & (exact >= config.min_range) & (exact <= config.max_range)
-             & ~lost)
-    return RangeReading(np.where(valid, measured, np.nan), valid)
+    distances = np.atleast_2d(distances)
+    return SensorNoise.draw(len(distances), config, rng).apply(distances, config)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """The random part of n readings, drawn before they are taken, so that each can be
+    modelled the moment it is (the twin's minimum-height failsafe reads them in flight) with
+    the draws `apply_sensor_model` takes for all n at once.
+
+    noise: m (n,). lost: dropped readings (n,).
+    """
+
+    noise: np.ndarray
+    lost: np.ndarray
+
+    @classmethod
+    def draw(cls, n: int, config: RangefinderConfig, rng: np.random.Generator) -> SensorNoise:
+        """n readings' draws: n normals, then n uniforms."""
+        noise = rng.standard_normal(n) * config.sigma
+        return cls(noise, rng.random(n) < config.dropout)
+
+    def apply(self, distances: np.ndarray, config: RangefinderConfig,
+              rows: slice = slice(None)) -> RangeReading:
+        """The readings `rows` of the n, from their exact ray distances (m, (len(rows),
+        n_rays), -1 = miss)."""
+        exact = nearest_hit(np.atleast_2d(distances))
+        measured = exact + self.noise[rows]
+        valid = (np.isfinite(measured) & (exact >= config.min_range)
+                 & (exact <= config.max_range) & ~self.lost[rows])
+        return RangeReading(np.where(valid, measured, np.nan), valid)

@@ -23,6 +23,7 @@ import numpy as np
 
 from flight.experiments.campaign_record import OutcomeLog
 from flight.experiments.executors import RunOptions, run_tasks
+from flight.links.failsafe import FailsafeError
 from flight.links.twin import mission_twin_link
 from flight.mission.build import build_planner, make_learner, mission_terrain
 from flight.mission.config import MissionConfig
@@ -103,14 +104,22 @@ class TruthWatch:
         return self.link.position_covariance()
 
     def fly(self, action):
-        samples = self.link.fly(action)
+        try:
+            samples = self.link.fly(action)
+        except FailsafeError as exc:  # cut short (too low): what it flew counts as well
+            if exc.samples is not None:
+                self._flown(exc.samples)
+            raise
+        self._flown(samples)
+        return samples
+
+    def _flown(self, samples) -> None:
         self.produced += len(samples.z)
         info = samples.info
         self._clear(info.truth.position)
         if info.trace is not None and info.trace.true_position is not None:
             self._clear(info.trace.true_position)
         self._check_now()
-        return samples
 
     def hold(self, duration=None):
         self.link.hold(duration)

@@ -29,9 +29,12 @@ class FailsafeError(RuntimeError):
     flight.mission.loop.run_mission stops on one and returns a MissionResult whose status is
     the subclass's `status` and whose reason is the message; `bopomdp fly` then lands (unless
     the link-loss failsafe already did), writes the run folder and exits with status 3.
+    samples: the readings of the action it cut short (a flight.links.protocol.RangeSamples),
+    which the mission logs as that step's, or None when there were none to return.
     """
 
     status = "failsafe"
+    samples = None
 
 
 class GeofenceBreach(FailsafeError):

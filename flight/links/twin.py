@@ -8,6 +8,14 @@ flown, not the hovers between): an action flown for d seconds yields d x rate_hz
 within one, and actions flown for D seconds in all D x rate_hz, within one. Ground points
 are computed from the estimated pose and attitude, never the true ones; the truth goes only
 into `FlightInfo.truth` and `true_state()`, for diagnostics, metrics and tests.
+
+The minimum-height failsafe, as the MAVLink link's (flight.links.mavlink.link
+`_check_height`): each reading is checked as it is taken, as the vehicle reads it (the
+sensor model and the injected range faults, never the truth); the first valid one under
+`FailsafeConfig.min_height_agl` ends the action at that control tick, the vehicle holds at
+its estimated position (no climb: the reading may be the fault) and `LowAltitude` carries
+the readings taken up to it (`FailsafeError.samples`), so the mission logs them. Once per
+flight: the hold and landing after it are not cut short by the same low readings.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from flight.limits import MAX_ACTION_S
+from flight.links.failsafe import FailsafeConfig, LowAltitude
 from flight.links.protocol import FlightInfo, LinkError, PoseTrace, RangeSamples, TwinTruth
 from flight.links.protocol import ground_points as ground_points_of
 from planner.actions import Action, Pose
@@ -34,7 +43,8 @@ class TwinLink:
 
     terrain: the world's ground. altitude: default mapping altitude, world z m.
     rng: the quadrotor's one Generator (twin.quadrotor.Quadrotor spawns its streams).
-    faults: twin.faults specs to inject.
+    faults: twin.faults specs to inject. failsafe: its min_height_agl is the
+    minimum-height failsafe's limit (0 turns it off; the other limits are the MAVLink link's).
     Attributes: quadrotor, and for diagnostics config, sim, model, params, dt, nstep (the
     quadrotor's) and faults (its FaultInjector or None).
     """
@@ -45,8 +55,10 @@ class TwinLink:
     replayable = True
 
     def __init__(self, terrain: Terrain, altitude: float, rng: np.random.Generator,
-                 config: TwinConfig | None = None, faults: Sequence[FaultSpec] = ()) -> None:
+                 config: TwinConfig | None = None, faults: Sequence[FaultSpec] = (),
+                 failsafe: FailsafeConfig | None = None) -> None:
         self.config = config if config is not None else TwinConfig()
+        self.failsafe = failsafe if failsafe is not None else FailsafeConfig()
         self.terrain = terrain
         self._check_altitude(altitude)
         self.altitude = float(altitude)
@@ -58,6 +70,7 @@ class TwinLink:
         self._hold_target: np.ndarray | None = None
         self._hold_yaw = 0.0
         self._next_reading = self.reading_period  # flight s from the next action's start
+        self._low_fired = False  # the minimum-height failsafe fired in this flight
         self.started = False
         self.landed = False
 
@@ -86,6 +99,7 @@ class TwinLink:
         target = np.array([pose.x, pose.y, self.altitude])
         self.quadrotor.place(target, pose.heading)
         self.started, self.landed = True, False
+        self._low_fired = False
         self._ref_speed = 0.0
         self._next_reading = self.reading_period
         self._hold_target, self._hold_yaw = target, pose.heading
@@ -109,7 +123,11 @@ class TwinLink:
         Invalid readings keep NaN in z and range_m, and the estimated nadir in xy. info: the
         sim clock, duration and speed, the estimated position, position std and sensor
         position (ray origin) at each reading, the pose trace at trace_rate, and the truth
-        (TwinTruth)."""
+        (TwinTruth).
+
+        LowAltitude (the module docstring) when a reading in flight is under the minimum
+        height: the vehicle then holds where it is, and the exception's `samples` are the
+        readings up to that one."""
         self._require_flying()
         q = self.quadrotor
         c = self.config
@@ -127,11 +145,32 @@ class TwinLink:
         phys = np.round(t_samples / self.sim.dt).astype(int)
         ticks, offsets = phys // self.nstep, phys % self.nstep
         ref = ref_gen.sample(np.arange(n_ticks) * self.dt)
+        floor = 0.0 if self._low_fired else self.failsafe.min_height_agl
         with q.timed():
-            flown = q.fly_reference(ref, ticks, offsets)
+            flown = q.fly_reference(ref, ticks, offsets, stop_below=floor)
         self._ref_speed = speed
         self._hold_target = None
-        return self._samples(flown, speed)
+        samples = self._samples(flown, speed)
+        if flown.stopped:
+            # The sensor's clock runs on from the tick the flight stopped at.
+            span = len(flown.tracking_sq_error) * self.dt
+            self._next_reading = max(0.0, t_samples[len(flown.t) - 1] + self.reading_period
+                                     - span)
+            self._stop_low(flown.reading.range_m[-1], samples)
+        return samples
+
+    def _stop_low(self, height: float, samples: RangeSamples) -> None:
+        """The minimum-height failsafe: hold at the estimated position from now on (its
+        height too: no climb) and raise LowAltitude with the readings taken so far. The
+        sensor's clock goes on from the stop, as a flight's readings would."""
+        self._low_fired = True
+        self._hold_target = self.quadrotor.estimator.position.copy()
+        self._hold_yaw = quat_yaw(self.quadrotor.attitude_estimate)
+        self._ref_speed = 0.0
+        error = LowAltitude(f"rangefinder read {height:.2f} m, under the minimum "
+                            f"{self.failsafe.min_height_agl:g} m above ground")
+        error.samples = samples
+        raise error
 
     def _reading_times(self, span: float) -> np.ndarray:
         """The times (s since this action's start) of the readings in the `span` s it is
@@ -257,12 +296,14 @@ class TwinLink:
 
 
 def make_twin_link(terrain: Terrain, altitude: float, rng: np.random.Generator,
-                   faults: Sequence[FaultSpec] = (), **options: object) -> TwinLink:
+                   faults: Sequence[FaultSpec] = (), failsafe: FailsafeConfig | None = None,
+                   **options: object) -> TwinLink:
     """A `TwinLink` over `terrain` at `altitude` (m), configured by `options`
     (twin.quadrotor.twin_config's: any TwinConfig field, a rangefinder preset, or the flat
-    shortcuts such as wind, range_sigma, ptam_sigma), with `faults` injected. Unknown
-    option names raise TypeError."""
-    return TwinLink(terrain, altitude, rng, twin_config(**options), faults=tuple(faults))
+    shortcuts such as wind, range_sigma, ptam_sigma), with `faults` injected and the
+    `failsafe` limits (None: FailsafeConfig's). Unknown option names raise TypeError."""
+    return TwinLink(terrain, altitude, rng, twin_config(**options), faults=tuple(faults),
+                    failsafe=failsafe)
 
 
 def mission_twin_link(terrain: Terrain, config, rng: np.random.Generator,

@@ -230,6 +230,27 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
     status, last_range, reason = "completed", math.nan, ""
     rejected = {r: 0 for r in REASONS} if defence is not None else {}
     tally = TelemetryTally(link, resume.telemetry_rejected if resume is not None else None)
+
+    def observe(step: int, samples: RangeSamples) -> None:
+        """Screen (with a defence), log and add to the belief one step's readings."""
+        nonlocal last_range
+        screening = None
+        if defence is not None:
+            # The gate's predictive variance takes the belief's noise: the learned one
+            # with hyper "learned", not the configured sensor noise it started from.
+            screening = screen(belief, samples, defence, belief.noise_var, last_range)
+            last_range = screening.last_range
+            for key, count in screening.counts().items():
+                rejected[key] += count
+        if log is not None:
+            log.write(step, samples, screening)
+        if screening is not None:
+            xy, z = samples.xy[screening.accepted], samples.z[screening.accepted]
+        else:
+            xy, z = samples.good
+        if len(z):
+            belief.add(xy, z)
+
     t_mission = time.monotonic()
     try:
         link.start(fly_from, config.altitude)
@@ -258,23 +279,15 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
             action = decision.action
             dt = time.perf_counter() - t0
             reward = action_reward(belief, action, config)
-            samples = link.fly(action)
-            screening = None
-            if defence is not None:
-                # The gate's predictive variance takes the belief's noise: the learned one
-                # with hyper "learned", not the configured sensor noise it started from.
-                screening = screen(belief, samples, defence, belief.noise_var, last_range)
-                last_range = screening.last_range
-                for key, count in screening.counts().items():
-                    rejected[key] += count
-            if log is not None:
-                log.write(step, samples, screening)
-            if screening is not None:
-                xy, z = samples.xy[screening.accepted], samples.z[screening.accepted]
-            else:
-                xy, z = samples.good
-            if len(z):
-                belief.add(xy, z)
+            try:
+                samples = link.fly(action)
+            except FailsafeError as exc:
+                # A failsafe that cut the action short returns what it read up to then: the
+                # step's rows (logged as a step cut short is, without its steps.csv row).
+                if exc.samples is not None:
+                    observe(step, exc.samples)
+                raise
+            observe(step, samples)
             learning = learner.after_step(belief, step) if learner is not None else None
             total += reward
             rewards.append(reward)
