@@ -1,12 +1,20 @@
 """Fault injection in the twin: parsing, and each fault's effect on the sensor or the motion
 (against the healthy twin of the same seed: the fault stream is an extra child stream, so
-the two flights share every other random draw)."""
+the two flights share every other random draw); the minimum-height failsafe through
+`bopomdp fly`."""
 
 from __future__ import annotations
+
+import csv
+import json
+import re
 
 import numpy as np
 import pytest
 
+from flight.cli import main
+from flight.exits import EXIT_SAFE_STOP
+from flight.links.failsafe import FailsafeConfig
 from flight.links.twin import make_twin_link
 from planner.actions import ActionSet, Pose
 from twin.faults import FAULTS, FaultError, FaultSpec, parse_fault
@@ -20,10 +28,10 @@ def hills():
     return make_terrain("hills", np.random.default_rng(0))
 
 
-def _fly(terrain, faults=(), n=3, seed=1):
+def _fly(terrain, faults=(), n=3, seed=1, failsafe=None):
     """Start at the origin, fly n straight-ish actions; (link, [RangeSamples])."""
     link = make_twin_link(terrain, ALT, np.random.default_rng(seed),
-                          faults=[parse_fault(f) for f in faults])
+                          faults=[parse_fault(f) for f in faults], failsafe=failsafe)
     link.start(Pose(0.0, 0.0, 0.0), ALT)
     actions = ActionSet()
     return link, [link.fly(actions.actions(link.pose())[2]) for _ in range(n)]
@@ -64,7 +72,9 @@ def test_range_dropout_loses_readings(hills, healthy):
 
 
 def test_range_spikes_move_readings_by_half_to_two_metres(hills, healthy):
-    _, faulty = _fly(hills, ["range-spikes:0,100,1"])
+    # The spikes' own sizes: the minimum-height failsafe (off here) would stop the flight at
+    # the first one under 0.3 m (tests/test_twin_link.py).
+    _, faulty = _fly(hills, ["range-spikes:0,100,1"], failsafe=FailsafeConfig(min_height_agl=0))
     diff = np.concatenate([f.range_m - h.range_m for f, h in zip(faulty, healthy[1],
                                                                   strict=True)])
     diff = diff[np.isfinite(diff)]
@@ -127,3 +137,32 @@ def test_no_fault_leaves_the_flight_bit_for_bit(hills, healthy):
     assert link.faults is None
     for a, b in zip(again, healthy[1], strict=True):
         np.testing.assert_array_equal(a.range_m, b.range_m)
+
+
+# --- the minimum-height failsafe through `bopomdp fly` -------------------------------------
+def test_fly_stops_on_a_low_reading_lands_and_exits_3(tmp_path, capsys):
+    # 1 m over flat ground, every reading spiked from 4 s: the first downward spike under the
+    # 0.3 m minimum height stops the mission in its second action (seed 0).
+    np.save(tmp_path / "flat.npy", np.zeros((21, 21)))
+    (tmp_path / "low.toml").write_text("altitude = 1.0\n")
+    out = tmp_path / "run"
+    rc = main(["fly", "--terrain", str(tmp_path / "flat.npy"), "--terrain-size", "10x10",
+               "--config", str(tmp_path / "low.toml"), "--fault", "range-spikes:4,3,1",
+               "--steps", "6", "--seed", "0", "--quiet", "--rerun", "off", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == EXIT_SAFE_STOP
+    assert len(err) == 1 and re.search(r"failsafe low_altitude: rangefinder read 0\.\d\d m, "
+                                       r"under the minimum 0\.3 m above ground; landed", err[0])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "low_altitude" and 0 < summary["steps_flown"] < 6
+    with (out / "steps.csv").open() as fh:
+        assert len(list(csv.DictReader(fh))) == summary["steps_flown"] + 1  # and the start
+    with (out / "observations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    # The step cut short is logged up to the reading that stopped it (no steps.csv row).
+    cut = [r for r in rows if int(r["step"]) == summary["steps_flown"] + 1]
+    assert cut and int(rows[-1]["step"]) == summary["steps_flown"] + 1
+    ranges = [float(r["range_m"]) for r in cut if r["valid"] == "1"]
+    assert 0.05 < ranges[-1] < 0.3  # above the sensor's 0.05 m minimum, where it says nothing
+    assert not any(0.05 < r < 0.3 for r in ranges[:-1])
+    assert f"{float(ranges[-1]):.2f}" in err[0]

@@ -1,14 +1,19 @@
-"""TwinLink end to end: hover, tracking, wind, repeatability, samples, options."""
+"""TwinLink end to end: hover, tracking, wind, repeatability, samples, options, the
+minimum-height failsafe."""
 
 from __future__ import annotations
+
+import re
 
 import numpy as np
 import pytest
 
+from flight.links.failsafe import FailsafeConfig, LowAltitude
 from flight.links.protocol import RangeSamples
 from flight.links.twin import TwinLink, make_twin_link
 from planner.actions import ActionSet, Pose, turns_up_to
-from twin.models.terrain_gen import make_terrain
+from twin.faults import parse_fault
+from twin.models.terrain_gen import Terrain, make_terrain
 from twin.sim import WindConfig
 
 ALT = 3.0
@@ -260,3 +265,121 @@ def test_link_readings_noise_free_equal_trimesh(name):
         expected = np.empty(len(s.z))
         expected[idx] = np.linalg.norm(locs - origin[idx], axis=1)
         np.testing.assert_allclose(s.range_m, expected, atol=1e-3)
+
+
+# --- the minimum-height failsafe -------------------------------------------------------------
+RAMP_TOP = 0.9  # the ramp's plateau: 0.1 m under the 1 m mapping altitude
+
+
+@pytest.fixture(scope="module")
+def ramp():
+    """Flat at 0 for x < 0, rising 0.4 m a metre to RAMP_TOP at x = 2.25 (the vehicle flies
+    level towards it along +x), 6 x 4 m."""
+    x, y = np.linspace(-1.0, 5.0, 61), np.linspace(-2.0, 2.0, 41)
+    heights = np.tile(np.clip(0.4 * x, 0.0, RAMP_TOP), (len(y), 1))
+    return Terrain(heights, (-1.0, 5.0), (-2.0, 2.0), "ramp")
+
+
+def _clearance(terrain: Terrain, positions: np.ndarray) -> float:
+    """The lowest true height above the terrain under the vehicle, m."""
+    p = np.asarray(positions, dtype=float).reshape(-1, 3)
+    return float(np.min(p[:, 2] - terrain.height(p[:, :2])))
+
+
+def _up_the_ramp(ramp: Terrain, min_height: float, seed: int = 0):
+    """Fly three straight 1 m actions up the ramp at 1 m altitude (stopping at a failsafe),
+    then hold 2 s. (link, [RangeSamples flown], LowAltitude or None, lowest true clearance
+    in flight and in the hold, m)."""
+    link = make_twin_link(ramp, 1.0, np.random.default_rng(seed), min_clearance=0.1,
+                          failsafe=FailsafeConfig(min_height_agl=min_height))
+    link.start(Pose(0.0, 0.0, 0.0), 1.0)
+    flown, stop, low = [], None, np.inf
+    for _ in range(3):
+        try:
+            flown.append(link.fly(ActionSet().actions(link.pose())[2]))
+        except LowAltitude as exc:
+            stop = exc
+            flown.append(exc.samples)
+        truth = flown[-1].info
+        low = min(low, _clearance(ramp, truth.truth.position),
+                  _clearance(ramp, truth.trace.true_position))
+        if stop is not None:
+            break
+    for _ in range(20):
+        link.hold(0.1)
+        low = min(low, _clearance(ramp, link.true_state().position))
+    return link, flown, stop, low
+
+
+def test_a_reading_under_the_minimum_height_stops_the_flight_at_once(ramp):
+    link, flown, stop, low = _up_the_ramp(ramp, 0.3)
+    # The independent reference: the same seed with the check off (min_height_agl 0) flies
+    # the same physics and noise up to the stop, then on up to the plateau.
+    free_link, free, free_stop, free_low = _up_the_ramp(ramp, 0.0)
+    assert stop is not None and free_stop is None
+    assert re.fullmatch(r"rangefinder read 0\.\d\d m, under the minimum 0\.3 m above ground",
+                        str(stop))
+    assert stop.status == "low_altitude"
+    cut = stop.samples
+    # It fired at the first valid reading under 0.3 m, and that one ended the action.
+    r = cut.range_m[cut.valid]
+    assert r[-1] < 0.3 and np.all(r[:-1] >= 0.3)
+    assert all(np.all(s.range_m[s.valid] >= 0.3) for s in flown[:-1])
+    # Every reading up to the stop is returned, bit for bit the unchecked flight's.
+    step = len(flown) - 1
+    assert len(cut.z) < len(free[step].z)
+    for got, want in zip(flown, free, strict=False):
+        n = len(got.z)
+        for name in ("range_m", "z", "xy", "t"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name)[:n])
+    # Without the check the vehicle flew on to 0.1 m over the plateau (measured 0.09 m);
+    # with it, it held where the reading fell under 0.3 m: braking from 1 m/s there lost
+    # it some 6 cm (measured 0.22 m), far above the unchecked flight's.
+    assert free_low < RAMP_TOP - 0.75
+    assert low > free_low + 0.1
+    # It holds where it stopped (its estimate at the stop, 5 cm: the estimator's error and
+    # the braking's settling, measured ~1 cm), not at the action's end a metre on.
+    stopped_at = cut.info.estimated_position[-1]
+    held = link.estimated_state().position
+    assert np.linalg.norm(held[:2] - stopped_at[:2]) < 0.05
+
+
+def test_the_minimum_height_failsafe_fires_once_a_flight(ramp):
+    link, _, stop, _ = _up_the_ramp(ramp, 0.3)
+    assert stop is not None
+    # A caller that flies on (the mission does not) is not stopped again by the same low
+    # readings, as the MAVLink link's failsafe (flight.links.mavlink.link._check_height).
+    more = link.fly(ActionSet().actions(link.pose())[2])
+    assert np.nanmin(more.range_m) < 0.3
+    # A new take-off is a new flight: armed again.
+    link.start(Pose(0.0, 0.0, 0.0), 1.0)
+    with pytest.raises(LowAltitude):
+        for _ in range(3):
+            link.fly(ActionSet().actions(link.pose())[2])
+
+
+def test_the_failsafe_reads_the_sensor_as_the_vehicle_does_not_the_truth():
+    # Over flat ground 1 m below, spikes of 0.5-2 m (twin.faults): the first downward
+    # spike under 0.3 m stops the flight though the true range is ~1 m; without the check
+    # the same flight goes on through them.
+    flat = Terrain(np.zeros((11, 11)), (-5.0, 5.0), (-5.0, 5.0), "flat")
+    outcomes = []
+    for min_height in (0.3, 0.0):
+        link = make_twin_link(flat, 1.0, np.random.default_rng(1), min_clearance=0.1,
+                              faults=[parse_fault("range-spikes:start=0,duration=100,"
+                                                  "strength=1")],
+                              failsafe=FailsafeConfig(min_height_agl=min_height))
+        link.start(Pose(-2.0, 0.0, 0.0), 1.0)
+        try:
+            outcomes.append(link.fly(ActionSet().actions(link.pose())[2]))
+        except LowAltitude as exc:
+            outcomes.append(exc)
+    stop, free = outcomes
+    assert isinstance(stop, LowAltitude) and isinstance(free, RangeSamples)
+    cut = stop.samples
+    assert 0.05 < cut.range_m[-1] < 0.3
+    # The truth under the sensor: ~0.99 m (1 m less the sensor's 7 mm offset below the
+    # centre, the vehicle's few-cm altitude error).
+    assert cut.info.truth.position[-1, 2] > 0.9
+    assert len(cut.z) < len(free.z)
+    np.testing.assert_array_equal(cut.range_m, free.range_m[:len(cut.z)])

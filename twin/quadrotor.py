@@ -377,7 +377,7 @@ class Quadrotor:
 
         Each reading is modelled as it is taken (noise, limits, dropouts, then the range
         faults), as the autopilot would see it; the first valid one under `stop_below` m
-        (0: never) stops the flight at the end of its control tick (`stopped`), the rest of
+        (0: never; above the sensor's minimum) stops the flight at the end of its control tick (`stopped`), the rest of
         `ref` not flown: the caller's minimum-height failsafe (flight.links.twin)."""
         sim, est = self.sim, self.estimator
         data = sim.data
@@ -433,7 +433,9 @@ class Quadrotor:
                 r_est[i] = self.rotation_estimate
                 reading = self._model_reading(noise, dists, t_s, i)
                 rng_m[i], valid[i] = reading.range_m[0], reading.valid[0]
-                if valid[i] and rng_m[i] < stop_below:
+                # A reading at the sensor's minimum (a spike clipped to it) is how a sensor
+                # says "nothing": the MAVLink link's checks refuse it (failsafe.range_ok).
+                if valid[i] and c.rangefinder.min_range < rng_m[i] < stop_below:
                     stopped, n_read = True, i + 1
                     break
             sim.step(ctrl, self.nstep - done)
