@@ -6,6 +6,7 @@ the two flights share every other random draw); the minimum-height failsafe thro
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import re
 
@@ -14,8 +15,10 @@ import pytest
 
 from flight.cli import main
 from flight.exits import EXIT_SAFE_STOP
+from flight.experiments import campaign
+from flight.experiments.campaign import run_one
 from flight.links.failsafe import FailsafeConfig
-from flight.links.twin import make_twin_link
+from flight.links.twin import make_twin_link, mission_twin_link
 from planner.actions import ActionSet, Pose
 from twin.faults import FAULTS, FaultError, FaultSpec, parse_fault
 from twin.models.terrain_gen import make_terrain
@@ -166,3 +169,20 @@ def test_fly_stops_on_a_low_reading_lands_and_exits_3(tmp_path, capsys):
     assert 0.05 < ranges[-1] < 0.3  # above the sensor's 0.05 m minimum, where it says nothing
     assert not any(0.05 < r < 0.3 for r in ranges[:-1])
     assert f"{float(ranges[-1]):.2f}" in err[0]
+
+
+def test_the_campaign_run_that_crashed_is_stopped_safe_by_the_failsafe(tmp_path, monkeypatch):
+    # docs/faults.md's campaign run: a 1 m pose jump over a hill top, seed 2. Its reference
+    # is the same run with the check off (min_height_agl 0), which comes within 0.15 m of
+    # the ground (the campaign's "crashed"); with it on, the run stops low_altitude above that.
+    jump = FaultSpec("pose-jump", strength=1.0)
+    args = (jump, 2, 8, 20, 2, 0.15)
+    safe = run_one(*args, tmp_path / "on")
+    monkeypatch.setattr(campaign, "mission_twin_link",
+                        functools.partial(mission_twin_link,
+                                          failsafe=FailsafeConfig(min_height_agl=0.0)))
+    free = run_one(*args, tmp_path / "off")
+    assert free.status == "crashed" and free.min_clearance < 0.15
+    assert safe.status == "low_altitude" and safe.min_clearance > free.min_clearance + 0.1
+    # The cut step's readings are counted and logged: nothing lost.
+    assert safe.lost == 0 and safe.produced < free.produced

@@ -376,9 +376,10 @@ class Quadrotor:
         sample_ticks[i] plus sample_offsets[i] physics steps, for each reading i.
 
         Each reading is modelled as it is taken (noise, limits, dropouts, then the range
-        faults), as the autopilot would see it; the first valid one under `stop_below` m
-        (0: never; above the sensor's minimum) stops the flight at the end of its control tick (`stopped`), the rest of
-        `ref` not flown: the caller's minimum-height failsafe (flight.links.twin)."""
+        faults), as the autopilot would see it; the first valid one above the sensor's
+        minimum and under `stop_below` m (0: never) stops the flight at the end of its
+        control tick (`stopped`), the rest of `ref` not flown: the caller's minimum-height
+        failsafe (flight.links.twin)."""
         sim, est = self.sim, self.estimator
         data = sim.data
         c = self.config

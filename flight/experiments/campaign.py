@@ -3,7 +3,8 @@ seeds, each a short twin mission with the defences on (flight.mission.defence), 
 fault-free mission of the same seed, on the experiments' executors.
 
 Per run: completed (flew every step), failed safe (the pose stayed unusable past the
-defence's max_hold and the mission landed early), crashed (the true vehicle came within
+defence's max_hold and the mission landed early), failsafe (a link failsafe stopped it: the
+twin's minimum-height one, held and landed), crashed (the true vehicle came within
 `clearance` metres of the terrain under it while flying, or the simulation diverged),
 readings rejected (by the defence: pose, stuck, gate; the sensor's own invalid readings are
 not counted), observations lost (readings the link returned that are missing from
@@ -47,8 +48,13 @@ DEFAULT_STRENGTHS: dict[str, tuple[float, ...]] = {
     "motor-weak": (0.2, 0.4),
 }
 EXTRA_CASES = ("pose-loss:start=4,duration=30,strength=1",)
-COLUMNS = ("fault", "strength", "duration_s", "runs", "completed", "failed_safe", "crashed",
+COLUMNS = ("fault", "strength", "duration_s", "runs", "completed", "failed_safe", "failsafe",
+           "crashed",
            "readings_rejected", "observations_lost", "rmse_m", "rmse_vs_fault_free_m")
+
+
+# The link failsafes' statuses (flight.links.failsafe); the twin has the minimum height only.
+LINK_FAILSAFES = ("low_altitude", "geofence_breach", "link_lost")
 
 
 def default_cases() -> tuple[FaultSpec, ...]:
@@ -62,7 +68,7 @@ class RunOutcome:
 
     fault: str
     seed: int
-    status: str          # completed | failed_safe | crashed
+    status: str          # completed | failed_safe | crashed | a failsafe's (low_altitude)
     rejected: int
     produced: int
     logged: int
@@ -247,6 +253,7 @@ def tabulate(cases: tuple[FaultSpec, ...], outcomes: dict[tuple[str, int], RunOu
             "runs": len(runs),
             "completed": sum(r.status == "completed" for r in runs),
             "failed_safe": sum(r.status == "failed_safe" for r in runs),
+            "failsafe": sum(r.status in LINK_FAILSAFES for r in runs),
             "crashed": sum(r.status == "crashed" for r in runs),
             "readings_rejected": sum(r.rejected for r in runs),
             "observations_lost": sum(r.lost for r in runs),
@@ -257,12 +264,14 @@ def tabulate(cases: tuple[FaultSpec, ...], outcomes: dict[tuple[str, int], RunOu
 
 
 def markdown(rows: list[dict], baseline_rmse: float) -> str:
-    head = ("| fault | strength | duration (s) | runs | completed | failed safe | crashed | "
-            "readings rejected | observations lost | final RMSE (m) | RMSE - fault-free (m) |")
-    lines = [head, "|" + "---|" * 11]
+    head = ("| fault | strength | duration (s) | runs | completed | failed safe | failsafe | "
+            "crashed | readings rejected | observations lost | final RMSE (m) | "
+            "RMSE - fault-free (m) |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(f"| {r['fault']} | {r['strength']:g} | {r['duration_s']:g} | {r['runs']} "
-                     f"| {r['completed']} | {r['failed_safe']} | {r['crashed']} "
+                     f"| {r['completed']} | {r['failed_safe']} | {r['failsafe']} "
+                     f"| {r['crashed']} "
                      f"| {r['readings_rejected']} | {r['observations_lost']} "
                      f"| {r['rmse_m']:.3f} | {r['rmse_vs_fault_free_m']:+.3f} |")
     lines.append(f"\nFault-free runs: mean final RMSE {baseline_rmse:.3f} m.")

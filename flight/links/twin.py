@@ -307,10 +307,11 @@ def make_twin_link(terrain: Terrain, altitude: float, rng: np.random.Generator,
 
 
 def mission_twin_link(terrain: Terrain, config, rng: np.random.Generator,
-                      faults: Sequence[FaultSpec] = ()) -> TwinLink:
+                      faults: Sequence[FaultSpec] = (),
+                      failsafe: FailsafeConfig | None = None) -> TwinLink:
     """The twin for a mission `config` (flight.mission.config.MissionConfig): the sensor
     noise, its rate and the speed come from the mission (the belief's noise_var defaults to
-    noise_std^2, so the GP knows the sensor it is fed by)."""
-    return make_twin_link(terrain, config.altitude, rng, faults=faults,
+    noise_std^2, so the GP knows the sensor it is fed by); `failsafe` as make_twin_link's."""
+    return make_twin_link(terrain, config.altitude, rng, faults=faults, failsafe=failsafe,
                           range_sigma=config.noise_std, range_rate_hz=config.range_rate_hz,
                           speed=config.speed)
