@@ -29,6 +29,7 @@ from flight.links.mavlink.setpoints import GoTo  # noqa: E402
 from flight.links.protocol import LinkError  # noqa: E402
 from planner.actions import ActionSet, Pose  # noqa: E402
 from tests.support import free_udp_port  # noqa: E402
+from twin.sitl.link_faults import LOW_RANGE_M  # noqa: E402
 from twin.sitl.server import stop_vehicle  # noqa: E402
 
 FS = FailsafeConfig()  # the limits the CLI's link flies with
@@ -213,6 +214,16 @@ def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys)
     assert len(err) == 1 and "failsafe low_altitude" in err[0]
     assert summary["status"] == "low_altitude" and 0 < summary["steps_flown"] < 40
     assert "under the minimum" in summary["stop_reason"]
+    # The action it cut short is logged up to the low reading that stopped it (the step's
+    # rows, without a steps.csv row): flown heights, then the low ones (the link checks the
+    # latest reading at each 20 ms wait, so one or two more may have come in since the first).
+    with (tmp_path / "run" / "observations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    cut = [r for r in rows if int(r["step"]) == summary["steps_flown"] + 1]
+    assert cut and rows[-1] is cut[-1]
+    ranges = [float(r["range_m"]) for r in cut if r["valid"] == "1"]
+    low = ranges.index(LOW_RANGE_M)
+    assert min(ranges[:low], default=np.inf) > 1.0 and set(ranges[low:]) == {LOW_RANGE_M}
     s = json.loads(stats_path.read_text())
     t_fault = s["range_fault_wall"]  # the first low reading left the vehicle
     assert t_fault is not None

@@ -130,6 +130,7 @@ class MavlinkLink:
         self.altitude = 0.0
         self._t_mission: float | None = None  # vehicle s at the end of start()
         self._low_fired = False  # the minimum-height failsafe fired (_check_height)
+        self._low_at = 0.0  # vehicle s of the reading it fired on
         self._stream_id = 0
         self._started_ack: dict[int, float] = {}
         self._span: tuple[tuple[float, float], tuple[float, float]] | None = None
@@ -299,7 +300,7 @@ class MavlinkLink:
         h = cur / 100.0
         if (self._t_mission is not None and t > self._t_mission and lo < cur < hi and q != 1
                 and h < self.config.failsafe.min_height_agl):
-            self._low_fired = True
+            self._low_fired, self._low_at = True, t
             self.send_stream(HoldHere(self.telemetry.positions[-1][1]))
             raise LowAltitude(f"rangefinder read {h:.2f} m, under the minimum "
                               f"{self.config.failsafe.min_height_agl:g} m above ground")
@@ -368,7 +369,8 @@ class MavlinkLink:
     def fly(self, action: Action) -> RangeSamples:
         """Stream the action's reference from the worker and return every reading the
         vehicle sent over its flight (module docstring). GeofenceBreach (nothing sent) if
-        any of it leaves the fence."""
+        any of it leaves the fence; LowAltitude (_check_height) with the readings up to the
+        low one as its `samples`."""
         c = self.config
         dense = action.position(np.linspace(0.0, 1.0, 101))
         pts = np.column_stack([dense, np.full(len(dense), self.altitude)])
@@ -386,7 +388,11 @@ class MavlinkLink:
         t0 = self.send_stream(stream, start_at)
         self._spline = (stream, t0)
         t_end = t0 + stream.duration
-        self._wait_vehicle_time(t_end + c.max_reading_gap)
+        try:
+            self._wait_vehicle_time(t_end + c.max_reading_gap)
+        except LowAltitude as exc:  # held at once: what it read up to then is the step's
+            exc.samples = self._samples(t0, self._low_at, speed)
+            raise
         self._mark_span()
         return self._samples(t0, t_end, speed)
 
