@@ -463,6 +463,9 @@ class Quadrotor:
         c = self.config
         reading = noise.apply(dists[i:i + 1], c.rangefinder, slice(i, i + 1))
         if self.faults is not None:  # fault injection: dropouts, spikes, a stuck sensor
+            # Drawn as each reading is taken (since 2026-12-20; before, after the action): a
+            # flight with pose-loss and a range fault on in one action draws the fault stream
+            # in another order than it did (one fault at a time: the same draws).
             reading = self.faults.apply_range(t_s[i:i + 1], reading, c.rangefinder)
         return reading
 

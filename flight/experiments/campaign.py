@@ -49,8 +49,8 @@ DEFAULT_STRENGTHS: dict[str, tuple[float, ...]] = {
 }
 EXTRA_CASES = ("pose-loss:start=4,duration=30,strength=1",)
 COLUMNS = ("fault", "strength", "duration_s", "runs", "completed", "failed_safe", "failsafe",
-           "crashed",
-           "readings_rejected", "observations_lost", "rmse_m", "rmse_vs_fault_free_m")
+           "crashed", "readings_rejected", "observations_lost", "rmse_m",
+           "rmse_vs_fault_free_m")
 
 
 # The link failsafes' statuses (flight.links.failsafe); the twin has the minimum height only.

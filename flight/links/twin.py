@@ -161,8 +161,7 @@ class TwinLink:
 
     def _stop_low(self, height: float, samples: RangeSamples) -> None:
         """The minimum-height failsafe: hold at the estimated position from now on (its
-        height too: no climb) and raise LowAltitude with the readings taken so far. The
-        sensor's clock goes on from the stop, as a flight's readings would."""
+        height too: no climb) and raise LowAltitude with the readings taken so far."""
         self._low_fired = True
         self._hold_target = self.quadrotor.estimator.position.copy()
         self._hold_yaw = quat_yaw(self.quadrotor.attitude_estimate)
