@@ -125,8 +125,11 @@ def test_defended_mission_survives_each_fault(fault, tmp_path):
         assert rejected, "the fault produced no rejected reading"
 
 
-def test_no_rejected_reading_reaches_the_belief(tmp_path):
-    """Fly a defended mission directly and compare the belief with the log."""
+@pytest.mark.parametrize("min_height", [0.0, 0.3])
+def test_no_rejected_reading_reaches_the_belief(tmp_path, min_height):
+    """Fly a defended mission directly and compare the belief with the log; with the
+    minimum-height failsafe on, a spike under 0.3 m stops it mid-action."""
+    from flight.links.failsafe import FailsafeConfig
     from flight.links.twin import make_twin_link
     from flight.mission.build import build_planner
     from flight.mission.config import MissionConfig
@@ -139,7 +142,8 @@ def test_no_rejected_reading_reaches_the_belief(tmp_path):
     start_rng, planner_rng, sensor_rng = mission_streams(3, 0, planner_index(config.planner))
     link = make_twin_link(terrain, config.altitude, sensor_rng,
                           faults=[parse_fault("range-spikes:3,6,1"),
-                                  parse_fault("range-stuck:8,2,1")])
+                                  parse_fault("range-stuck:8,2,1")],
+                          failsafe=FailsafeConfig(min_height_agl=min_height))
     readings = []
     result = run_mission(config, link, build_planner(config, planner_rng), terrain, start_rng,
                          out_dir=tmp_path, defence=DefenceConfig(),
@@ -151,6 +155,14 @@ def test_no_rejected_reading_reaches_the_belief(tmp_path):
     # The belief holds exactly the accepted rows, in order (repr() round-trips floats).
     np.testing.assert_array_equal(result.samples_xy, acc[:, :2])
     np.testing.assert_array_equal(result.samples_z, acc[:, 2])
-    assert sum(result.rejected[k] for k in ("gate", "stuck")) > 0
-    # Every reading the link returned is a row: 20 Hz over 5 actions of a second or more.
-    assert len(rows) == sum(readings) and len(readings) == 5 and min(readings) >= 19
+    if not min_height:
+        assert sum(result.rejected[k] for k in ("gate", "stuck")) > 0
+        # Every reading the link returned is a row: 20 Hz over 5 actions of a second or more.
+        assert len(rows) == sum(readings) and len(readings) == 5 and min(readings) >= 19
+        return
+    # Stopped by a spike in an action (seed 3: the third): the finished steps' rows, then
+    # the cut step's, up to the low reading, which is in the belief's log like the others.
+    assert result.status == "low_altitude" and len(readings) < 5
+    cut = [r for r in rows if int(r["step"]) == len(readings) + 1]
+    assert len(rows) == sum(readings) + len(cut) and 0 < len(cut) < 19
+    assert 0.05 < float(cut[-1]["range_m"]) < 0.3
