@@ -145,6 +145,10 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help=f"the continuous planners' progressive widening: at most "
                         f"max(offered, floor(K sqrt N)) children a node after N visits "
                         f"(default {M.widen_k:g})")
+    p.add_argument("--widen-batch", type=int, default=None, metavar="Q",
+                   help=f"the continuous planners' widening proposes Q children at once "
+                        f"(GP-BUCB), their first visits evaluated in one product "
+                        f"(default {M.widen_batch})")
     p.add_argument("--refit-every", type=int, default=None, metavar="N",
                    help=f"refit a learned belief every N steps (default {M.refit_every})")
     p.add_argument("--config", default=None, metavar="TOML",

@@ -46,6 +46,11 @@ class ActionBO:
         Every node by default: the root alone with k = 1 (which widens it from N = 36)
         was no better at equal planning time in 15-trial runs at depth 3 and worse at
         depth 4 (README, "Continuous actions").
+    widen_batch: children a widening node proposes at once, q (1: one per widening, as
+        before). With q > 1 the node picks q turns by GP-BUCB (BOMCTS.propose_batch),
+        projects and evaluates their first visits in one product (Lookahead.steps) and
+        adds them one per widening that progressive widening allows, the next batch
+        proposed when they are all added.
     """
 
     lengthscale: float = 0.3
@@ -56,6 +61,7 @@ class ActionBO:
     grid: int = 61
     tries: int = 3
     widen_depth: int | None = None
+    widen_batch: int = 1
 
     def __post_init__(self) -> None:
         for name in ("lengthscale", "noise", "widen_k"):
@@ -70,6 +76,8 @@ class ActionBO:
             raise ValueError("the acquisition needs a grid of >= 3 points and >= 1 try")
         if self.widen_depth is not None and self.widen_depth < 1:
             raise ValueError(f"widen_depth must be >= 1 or None, got {self.widen_depth}")
+        if int(self.widen_batch) != self.widen_batch or self.widen_batch < 1:
+            raise ValueError(f"widen_batch must be an integer >= 1, got {self.widen_batch}")
 
 
 class TurnGP:
@@ -106,7 +114,7 @@ class TurnGP:
         return mu + beta * sd
 
 
-def maximise_ucb(gp: TurnGP, beta: float, theta: np.ndarray,
+def maximise_ucb(gp: TurnGP | BelievedUCB, beta: float, theta: np.ndarray,
                  allowed: np.ndarray) -> tuple[float, int]:
     """argmax of the UCB over the turns: the best `allowed` point of the grid `theta` (k,),
     refined by the vertex of the parabola through it and its two neighbours when both are
@@ -128,6 +136,25 @@ def maximise_ucb(gp: TurnGP, beta: float, theta: np.ndarray,
     return float(theta[i]), i
 
 
+class BelievedUCB:
+    """The UCB of GP-BUCB (Desautels, Krause and Burdick 2014) for the j-th turn of a batch:
+    the mean of `gp` (the children's returns) and the sd of the same GP had it also seen
+    the batch's earlier turns, each as one return (the first visit each will get). A
+    hallucinated return equal to the posterior mean leaves the mean unchanged, so only the
+    sd shrinks around the turns already picked and the next pick moves elsewhere unless
+    the mean there outweighs it."""
+
+    def __init__(self, gp: TurnGP, picked: list[float], settings: ActionBO,
+                 visits: np.ndarray) -> None:
+        self._gp = gp
+        turns = np.concatenate([gp.turns, picked])
+        counts = np.concatenate([visits, np.ones(len(picked))])
+        self._sd = TurnGP(turns, np.zeros(len(turns)), counts, settings)  # sd ignores y
+
+    def ucb(self, theta: np.ndarray, beta: float) -> np.ndarray:
+        return self._gp.mean_sd(theta)[0] + beta * self._sd.mean_sd(theta)[1]
+
+
 class BOMCTS(MCTS):
     """Algorithm MCTS whose nodes widen over the continuous turn by BO (module docstring)."""
 
@@ -141,6 +168,10 @@ class BOMCTS(MCTS):
 
     def search(self, look: Lookahead, pose, actions: ActionSet, rng: np.random.Generator):
         self._closed: set[int] = set()
+        # widen_batch > 1: each node's proposed children not yet added, with their first
+        # visits (reward, fantasy belief), and the first visit of the child being added.
+        self._pending: dict[int, list[tuple[Action, tuple]]] = {}
+        self._visit: tuple | None = None
         return super().search(look, pose, actions, rng)
 
     def _untried_action(self, v: Node, look: Lookahead, actions: ActionSet,
@@ -155,22 +186,54 @@ class BOMCTS(MCTS):
                 len(self._actions_at(v.key, v.pose, actions)),
                 math.floor(c.widen_k * v.N ** c.widen_alpha)):
             return None
+        if c.widen_batch > 1:
+            return self._next_of_batch(v, look, actions, rng)
         action = self.propose(v, actions)
         if action is None:
             self._closed.add(id(v))
         return action
 
+    def _next_of_batch(self, v: Node, look: Lookahead, actions: ActionSet,
+                       rng: np.random.Generator) -> Action | None:
+        """The next of `v`'s proposed batch; a new batch of widen_batch when it is spent,
+        projected and first-visited in one product each (as the seeds' projection is)."""
+        queue = self._pending.get(id(v))
+        if not queue:
+            batch = self.propose_batch(v, actions, self.settings.widen_batch)
+            if not batch:
+                self._closed.add(id(v))
+                return None
+            blocks = look.blocks([self._key(v.key, a) for a in batch], [a.points for a in batch])
+            visits = look.steps(v.belief, blocks, rng, extend=v.depth + 1 < self.depth)
+            queue = self._pending[id(v)] = list(zip(batch, visits, strict=True))
+        action, self._visit = queue.pop(0)
+        return action
+
+    def _first_visit(self, v: Node, a: Action, key: tuple, look: Lookahead,
+                     rng: np.random.Generator):
+        """The batch's first visit of `a` when it has one (widen_batch > 1), else a step."""
+        visit, self._visit = self._visit, None
+        return visit if visit is not None else super()._first_visit(v, a, key, look, rng)
+
     def propose(self, v: Node, actions: ActionSet) -> Action | None:
         """The offered action maximising the UCB over `v`'s children, or None: a node whose
         only offer is the turn-back, whose offered grid turns are all tried, or whose best
         `tries` were refused."""
+        batch = self.propose_batch(v, actions, 1)
+        return batch[0] if batch else None
+
+    def propose_batch(self, v: Node, actions: ActionSet, q: int) -> list[Action]:
+        """Up to q offered actions for `v`, by GP-BUCB: the first maximises the UCB over
+        `v`'s children (what `propose` returns), each next one the UCB of BelievedUCB,
+        half a grid cell clear of the children and of the batch's earlier turns. Fewer
+        than q when the node runs out of offered turns as `propose` does."""
         children = v.children
         if any(ch.action.index == -1 for ch in children):
-            return None  # cornered: the turn-back is the node's only action
+            return []  # cornered: the turn-back is the node's only action
         c = self.settings
+        visits = np.array([ch.N for ch in children])
         gp = TurnGP(np.array([ch.action.turn for ch in children]),
-                    np.array([ch.R / ch.N for ch in children]),
-                    np.array([ch.N for ch in children]), c)
+                    np.array([ch.R / ch.N for ch in children]), visits, c)
         lo, hi = actions.turn_bounds
         theta = np.linspace(lo, hi, c.grid)
         # Half a grid cell around each child's turn: never propose a turn already tried.
@@ -178,15 +241,36 @@ class BOMCTS(MCTS):
         tried = gp.turns
         allowed = actions.offered_turns(v.pose, theta) & (
             np.min(np.abs(theta[:, None] - tried[None, :]), axis=1) > half)
+        batch: list[Action] = []
+        acquisition = gp
+        while len(batch) < q:
+            action = self._best_offered(acquisition, theta, allowed, tried, half, actions,
+                                        v.pose)
+            if action is None:
+                break
+            batch.append(action)
+            if len(batch) < q:
+                tried = np.append(tried, action.turn)
+                allowed &= np.abs(theta - action.turn) > half
+                acquisition = BelievedUCB(gp, [a.turn for a in batch], c, visits)
+        return batch
+
+    def _best_offered(self, acquisition, theta: np.ndarray, allowed: np.ndarray,
+                      tried: np.ndarray, half: float, actions: ActionSet,
+                      pose) -> Action | None:
+        """The acquisition's best offered turn more than `half` from every `tried` one;
+        grid points whose splines are refused are struck from `allowed` (None after
+        `tries` refusals or when nothing is allowed)."""
+        c = self.settings
         for _ in range(c.tries):
-            turn, i = maximise_ucb(gp, c.beta, theta, allowed)
+            turn, i = maximise_ucb(acquisition, c.beta, theta, allowed)
             if math.isnan(turn):
                 return None
             # The grid's own turn is offered (the mask is the bounds rule); the refined
             # one is checked, and the grid's stands in when it is refused or too close.
             for t in dict.fromkeys((turn, float(theta[i]))):
                 if np.min(np.abs(tried - t)) > half:
-                    action = actions.action_at(v.pose, t)
+                    action = actions.action_at(pose, t)
                     if actions.offers(action):
                         return action
             allowed[i] = False

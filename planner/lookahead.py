@@ -187,7 +187,12 @@ class Lookahead:
                                           self.units)))
         if not extend:
             return reward, None
-        m = len(mean)
+        return reward, self._extend(path, block, A, rng)
+
+    def _extend(self, path: PathBelief, block: Block, A: np.ndarray | None,
+                rng: np.random.Generator | None) -> PathBelief:
+        """The path extended by the block's fantasy, A = W_F S(F, P) (None at the root)."""
+        m = len(block.points)
         S22 = block.S + self.noise_var * np.eye(m)
         if A is not None:
             S22 = S22 - A.T @ A
@@ -205,7 +210,44 @@ class Lookahead:
             z = np.concatenate([path.z, rng.standard_normal(m)])
         else:
             z = np.zeros(f + m)
-        return reward, PathBelief(path.blocks + (block,), W, z)
+        return PathBelief(path.blocks + (block,), W, z)
+
+    def steps(self, path: PathBelief, blocks: list[Block], rng: np.random.Generator | None = None,
+              extend: bool = True) -> list[tuple[float, PathBelief | None]]:
+        """`step` of each of `blocks` from the same `path` (the first visits of a batch of a
+        node's children, planner/bo_mcts.py), their conditioning in one product: the cross
+        covariance S(F, P) = k(F, P) - V_F^T V_P of the path's fantasy points F with all
+        the blocks' points at once, then A = W_F S(F, P), the variances and the rewards
+        over the stacked points. Each block's extension is its own m x m factor, as in
+        `step`; sampled fantasies draw each block's normals in the blocks' order, as
+        successive `step` calls would. Equal to those calls up to rounding (the products'
+        summation order differs: tests/test_bo_mcts.py)."""
+        if not blocks:
+            return []
+        sizes = [len(b.points) for b in blocks]
+        cuts = np.cumsum(sizes)[:-1]
+        mean = np.concatenate([b.mean for b in blocks])
+        var = np.concatenate([np.diag(b.S) for b in blocks])
+        grad = np.vstack([b.grad for b in blocks])
+        A_all = None
+        if path.size:
+            F = np.vstack([b.points for b in path.blocks])
+            VF = np.hstack([b.V for b in path.blocks])
+            P = np.vstack([b.points for b in blocks])
+            VP = np.hstack([b.V for b in blocks])
+            A_all = path.W @ (self.kernel(F, P) - VF.T @ VP)  # (f, M)
+            var = np.maximum(var - np.einsum("ij,ij->j", A_all, A_all), 0.0)
+            if self._sampled:
+                mean = mean + A_all.T @ path.z
+                if self._need_G:
+                    w = path.W.T @ path.z
+                    grad = grad + np.vstack([
+                        (np.concatenate([self._dS(b, pb) for pb in path.blocks], axis=2) @ w).T
+                        for b in blocks])
+        rewards = point_rewards(mean, var, grad, self.kappa, self.kind, self.sigma, self.units)
+        As = [None] * len(blocks) if A_all is None else np.split(A_all, cuts, axis=1)
+        return [(float(np.sum(r)), self._extend(path, b, A, rng) if extend else None)
+                for b, r, A in zip(blocks, np.split(rewards, cuts), As, strict=True)]
 
     def fantasy_observations(self, path: PathBelief) -> tuple[np.ndarray, np.ndarray]:
         """The fantasy points (f, 2) and observations (f,) a path assumes: y_F = mean(F) +

@@ -106,9 +106,7 @@ class MCTS:
             a = self._untried_action(v, look, actions, rng)  # lines 16-17
             if a is not None:
                 key = self._key(v.key, a)
-                block = look.block(key, a.points)
-                last = v.depth + 1 == self.depth
-                r, belief = look.step(v.belief, block, rng, extend=not last)  # lines 18-19
+                r, belief = self._first_visit(v, a, key, look, rng)  # lines 18-19
                 child = Node(key, a.end, v.depth + 1, belief, a, r)
                 v.children.append(child)
                 self._count += 1
@@ -124,6 +122,13 @@ class MCTS:
         if v.untried:
             return v.untried.pop(int(rng.integers(len(v.untried))))
         return None
+
+    def _first_visit(self, v: Node, a: Action, key: tuple, look: Lookahead,
+                     rng: np.random.Generator) -> tuple[float, PathBelief | None]:
+        """Lines 18-19: the reward of `a` from `v` and the child's fantasy belief (None at
+        the last level, which nothing conditions on)."""
+        return look.step(v.belief, look.block(key, a.points), rng,
+                         extend=v.depth + 1 < self.depth)
 
     @staticmethod
     def _key(key: tuple, action: Action) -> tuple:

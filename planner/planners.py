@@ -43,6 +43,8 @@ class PlannerConfig:
         within the tree's reach plus the kernel's screening radius at this tolerance), or
         None to plan on the whole belief.
     widen_k: the continuous trees' progressive-widening coefficient (ActionBO.widen_k).
+    widen_batch: the children a continuous tree's widening proposes at once
+        (ActionBO.widen_batch).
     """
 
     kappa: float = 5.0
@@ -56,6 +58,7 @@ class PlannerConfig:
     units: str = "paper"
     local_tol: float | None = None
     widen_k: float = ActionBO.widen_k
+    widen_batch: int = ActionBO.widen_batch
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.kappa) and self.kappa >= 0):
@@ -72,7 +75,7 @@ class PlannerConfig:
         if self.local_tol is not None and not 0 < self.local_tol < 1:
             raise ValueError(f"local_tol must be in (0, 1) or None, got {self.local_tol}")
         MCTS(self.depth, self.iterations, self.kappa_mc, self.discount, self.choose)  # validates
-        ActionBO(widen_k=self.widen_k)  # validates
+        ActionBO(widen_k=self.widen_k, widen_batch=self.widen_batch)  # validates
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -189,11 +192,13 @@ class ContinuousTreePlanner(TreePlanner):
 
     name = "bopomdp-continuous"
     tree_search = BOMCTS
-    # The proposal's settings; None: ActionBO's defaults with the config's widen_k.
+    # The proposal's settings; None: ActionBO's defaults with the config's widen_k and
+    # widen_batch.
     action_bo: ActionBO | None = None
 
     def _tree(self, c: PlannerConfig) -> MCTS:
-        settings = self.action_bo if self.action_bo is not None else ActionBO(widen_k=c.widen_k)
+        settings = self.action_bo if self.action_bo is not None else ActionBO(
+            widen_k=c.widen_k, widen_batch=c.widen_batch)
         return self.tree_search(c.depth, c.iterations, c.kappa_mc, c.discount, c.choose,
                                 settings=settings)
 

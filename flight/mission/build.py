@@ -92,6 +92,7 @@ def planner_config(config: MissionConfig) -> PlannerConfig:
     return PlannerConfig(kappa=float(config.kappa), depth=int(config.depth),
                          iterations=int(config.iterations), sigma=config.sigma,
                          units=config.reward_units, widen_k=float(config.widen_k),
+                         widen_batch=int(config.widen_batch),
                          local_tol=LOCAL_TOL if config.belief == "local" else None)
 
 

@@ -82,7 +82,7 @@ MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
 LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
                   "belief", "samples_per_action", "reward_points", "range_rate_hz",
-                  "max_turn_deg", "discrete_turn_deg", "widen_k")
+                  "max_turn_deg", "discrete_turn_deg", "widen_k", "widen_batch")
 MAX_TURN = Rule(f"a number of degrees in (0, {MAX_TURN_DEG:g}]",
                 lambda v: is_number(v) and 0 < v <= MAX_TURN_DEG, float)
 
@@ -122,6 +122,10 @@ class MissionConfig:
         holds at most max(offered, floor(k sqrt N)) children after N visits (planner/
         bo_mcts.py ActionBO; 0.5, the measured default: a larger k widens from fewer
         visits). The discrete planners ignore it.
+    widen_batch: how many children a continuous planner's widening node proposes at once
+        (an integer in [1, 61], the acquisition grid; planner/bo_mcts.py ActionBO): 1, the
+        default, one per widening; q > 1 picks q turns by GP-BUCB and evaluates their first
+        visits in one product. The discrete planners ignore it.
     margin: how far inside the terrain's edges samples must stay, metres (>= 0).
     kappa: exploration-exploitation weight of Eq. traj_val_belief (>= 0).
     depth: MCTS look-ahead in actions (> 0; the paper: 3).
@@ -170,6 +174,7 @@ class MissionConfig:
     max_turn_deg: float = setting(60.0, MAX_TURN)
     discrete_turn_deg: float | None = setting(None, optional(MAX_TURN))
     widen_k: float = setting(ActionBO.widen_k, number(0, strict=True))
+    widen_batch: int = setting(ActionBO.widen_batch, integer(1, high=ActionBO.grid))
     margin: float = setting(0.1, number(0, high=MAX_LENGTH_M))
     kappa: float = setting(10.0, number(0, high=MAX_KAPPA))
     depth: int = setting(3, integer(1, high=MAX_DEPTH))
