@@ -35,6 +35,11 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    of bopomdp's time at 300 on the five, each pose planned by each in turn, with the
    root's children after the search (the equal-time counts of the k screen come from
    here).
+8. Batched widening (widen_batch q: GP-BUCB batches of q turns, their first visits in one
+   product) on section 7's tree with k = 2, depth 4: q = 3 and q = 5 at 70, 80, 90 and 100
+   iterations, and q = 1 at 70 (section 7's count) for reference, as multiples of
+   bopomdp's time at 300 on the five, each pose planned by each in turn [mean root
+   children] (the equal-time count of the batched experiments comes from here).
 
 Run one section alone: bench_action_bo.py 5.
 """
@@ -286,8 +291,36 @@ def widening_coefficient() -> None:
                           for (k, it), x, c in zip(runs, r, children[1:], strict=True)))
 
 
+def batched_widening() -> None:
+    from planner.planners import PlannerConfig, make_planner
+
+    counts = (70, 80, 90, 100)
+    runs = [(1, 70)] + [(q, it) for q in (3, 5) for it in counts]
+    print("8. depth 4, +-90 seeded with the five, k = 2, batched widening: bopomdp-continuous "
+          f"with q = 3 and q = 5 at {' / '.join(map(str, counts))} iterations (and q = 1 at "
+          "70), median time as a multiple of bopomdp's at 300 on the five [mean root children]")
+    for n in (50, 200, 400):
+        gp, five, poses = mission_belief(n, np.random.default_rng(n))
+        seeded = _spanning_90(five)
+        poses = _poses(five, poses)
+        planners = [make_planner("bopomdp", PlannerConfig(depth=4, iterations=300),
+                                 np.random.default_rng(1), five)]
+        planners += [make_planner("bopomdp-continuous",
+                                  PlannerConfig(depth=4, iterations=it, widen_k=2.0,
+                                                widen_batch=q),
+                                  np.random.default_rng(1), seeded) for q, it in runs]
+        decisions = _decide_all(gp, poses, planners)
+        t = _median_times(decisions)
+        children = np.mean([[len(d.candidates) for d in row] for row in decisions], axis=0)
+        r = t[1:] / t[0]
+        print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; "
+              + "; ".join(f"q {q} at {it}: {x:.2f}x [{c:.1f}]"
+                          for (q, it), x, c in zip(runs, r, children[1:], strict=True)))
+
+
 SECTIONS = {"1": acquisition, "2": widening, "3": equal_time, "4": proposal_share,
-            "5": wider_turns, "6": seeded_with_five, "7": widening_coefficient}
+            "5": wider_turns, "6": seeded_with_five, "7": widening_coefficient,
+            "8": batched_widening}
 
 if __name__ == "__main__":
     for key in sys.argv[1:] or SECTIONS:
