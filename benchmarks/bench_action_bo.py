@@ -39,7 +39,10 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    product) on section 7's tree with k = 2, depth 4: q = 3 and q = 5 at 70, 80, 90 and 100
    iterations, and q = 1 at 70 (section 7's count) for reference, as multiples of
    bopomdp's time at 300 on the five, each pose planned by each in turn [mean root
-   children] (the equal-time count of the batched experiments comes from here).
+   children] (the equal-time count of the batched experiments comes from here). Then
+   the lever's ceiling: the share of the search time (k = 2, 70 iterations, n = 200) spent
+   proposing widened children and in their first visits (projection and fantasy step),
+   for q = 1 and q = 3; the rest is the seeds, the rollouts and the descent.
 
 Run one section alone: bench_action_bo.py 5.
 """
@@ -316,6 +319,45 @@ def batched_widening() -> None:
         print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; "
               + "; ".join(f"q {q} at {it}: {x:.2f}x [{c:.1f}]"
                           for (q, it), x, c in zip(runs, r, children[1:], strict=True)))
+    _widening_share()
+
+
+def _widening_share() -> None:
+    """Section 8's second part: the share of the search spent on the widened children."""
+    from planner.actions import CONTINUOUS
+
+    spent = [0.0]
+
+    class Timed(BOMCTS):
+        def _untried_action(self, v, look, actions, rng):
+            seeds = len(v.untried or ())
+            t0 = time.perf_counter()
+            try:
+                return super()._untried_action(v, look, actions, rng)
+            finally:
+                if not seeds:  # a widening: the proposal (and, batched, its first visits)
+                    spent[0] += time.perf_counter() - t0
+
+        def _first_visit(self, v, a, key, look, rng):
+            t0 = time.perf_counter()
+            try:
+                return super()._first_visit(v, a, key, look, rng)
+            finally:
+                if a.index == CONTINUOUS:
+                    spent[0] += time.perf_counter() - t0
+
+    gp, five, poses = mission_belief(200, np.random.default_rng(200))
+    seeded = _spanning_90(five)
+    poses = _poses(five, poses)
+    for q in (1, 3):
+        spent[0], total = 0.0, 0.0
+        for pose in poses:
+            t0 = time.perf_counter()
+            Timed(4, 70, settings=ActionBO(widen_k=2.0, widen_batch=q)).search(
+                Lookahead(gp, 5.0), pose, seeded, np.random.default_rng(1))
+            total += time.perf_counter() - t0
+        print(f"   q = {q}, 70 iterations, n = 200: widened children's proposals and first "
+              f"visits {100 * spent[0] / total:4.1f} % of the search time")
 
 
 SECTIONS = {"1": acquisition, "2": widening, "3": equal_time, "4": proposal_share,
