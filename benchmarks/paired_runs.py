@@ -43,10 +43,12 @@ def _settings(mission: dict) -> str:
     """The settings that may differ between paired runs (earlier runs flew 60 degrees)."""
     seeds = mission.get("discrete_turn_deg")
     k = mission.get("widen_k", 0.5)  # absent in earlier runs, which widened at 0.5
+    q = mission.get("widen_batch", 1)  # absent in earlier runs, one proposal at a time
     return (f"{mission.get('iterations')} iterations, widest turn "
             f"{mission.get('max_turn_deg', 60.0):g} degrees"
             + ("" if seeds is None else f", discrete set to {seeds:g}")
-            + ("" if k == 0.5 else f", widen_k {k:g}"))
+            + ("" if k == 0.5 else f", widen_k {k:g}")
+            + ("" if q == 1 else f", widen_batch {q}"))
 
 
 def main(argv: list[str]) -> None:

@@ -15,6 +15,13 @@ over the grid points whose splines the bounds rule offers (ActionSet.offered_tur
 refined by a parabolic step in the best one's cell; the refined turn's spline is checked
 (ActionSet.offers), the grid point's standing in when it is refused.
 
+With widen_batch = q > 1 a widening node proposes q turns at once by GP-BUCB (Desautels,
+Krause and Burdick 2014: each next turn maximises the UCB whose sd also counts the batch's
+earlier turns as seen, the mean unchanged), projects their trajectories and evaluates their
+first visits from the node's belief in one product (Lookahead.steps), and adds them one
+per widening that progressive widening allows, in the order picked (the first is the
+single proposal). Default 1: one proposal per widening, as before, bit for bit.
+
 Keys name nodes by their turns (not the discrete index), so a rollout's discrete action
 and a tree child of the same turn share their trajectory block.
 """
