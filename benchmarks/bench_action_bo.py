@@ -37,7 +37,7 @@ Run: .venv/bin/python benchmarks/bench_action_bo.py
    here).
 8. Batched widening (widen_batch q: GP-BUCB batches of q turns, their first visits in one
    product) on section 7's tree with k = 2, depth 4: q = 3 and q = 5 at 70, 80, 90 and 100
-   iterations, and q = 1 at 70 (section 7's count) for reference, as multiples of
+   iterations, and q = 1 at 70 (section 7's count) and 80 for reference, as multiples of
    bopomdp's time at 300 on the five, each pose planned by each in turn [mean root
    children] (the equal-time count of the batched experiments comes from here). Then
    the lever's ceiling: the share of the search time (k = 2, 70 iterations, n = 200) spent
@@ -298,10 +298,10 @@ def batched_widening() -> None:
     from planner.planners import PlannerConfig, make_planner
 
     counts = (70, 80, 90, 100)
-    runs = [(1, 70)] + [(q, it) for q in (3, 5) for it in counts]
+    runs = [(1, 70), (1, 80)] + [(q, it) for q in (3, 5) for it in counts]
     print("8. depth 4, +-90 seeded with the five, k = 2, batched widening: bopomdp-continuous "
           f"with q = 3 and q = 5 at {' / '.join(map(str, counts))} iterations (and q = 1 at "
-          "70), median time as a multiple of bopomdp's at 300 on the five [mean root children]")
+          "70 and 80), median time as a multiple of bopomdp's at 300 on the five [mean root children]")
     for n in (50, 200, 400):
         gp, five, poses = mission_belief(n, np.random.default_rng(n))
         seeded = _spanning_90(five)
