@@ -301,7 +301,8 @@ def batched_widening() -> None:
     runs = [(1, 70), (1, 80)] + [(q, it) for q in (3, 5) for it in counts]
     print("8. depth 4, +-90 seeded with the five, k = 2, batched widening: bopomdp-continuous "
           f"with q = 3 and q = 5 at {' / '.join(map(str, counts))} iterations (and q = 1 at "
-          "70 and 80), median time as a multiple of bopomdp's at 300 on the five [mean root children]")
+          "70 and 80), median time as a multiple of bopomdp's at 300 on the five [mean root "
+          "children]")
     for n in (50, 200, 400):
         gp, five, poses = mission_belief(n, np.random.default_rng(n))
         seeded = _spanning_90(five)
