@@ -61,6 +61,10 @@ BAD_VALUES = {
                                    st.text(max_size=5)),
     "widen_k": st.one_of(st.floats(max_value=0.0), st.text(max_size=5),
                          st.sampled_from([float("nan"), float("inf")])),
+    # An integer in [1, 61] (the acquisition grid): none below, above, fractional or text.
+    "widen_batch": st.one_of(st.integers(max_value=0), st.integers(min_value=62),
+                             st.floats(1.01, 60.99).filter(lambda v: v != int(v)),
+                             st.text(max_size=5)),
     "unknown_key": st.integers(),
 }
 
