@@ -304,7 +304,8 @@ def _faults_parser(sub) -> None:
                              "two strengths, plus a 30 s tracking loss)")
     faults.add_argument("--clearance", type=float, default=None,
                         help="a true clearance over the terrain below this is a crash, m "
-                             "(default 0.15: the frame's half height plus margin)")
+                             "(default 0.15: the frame's half height plus margin; below "
+                             "0.3, what the altitude keeps over the highest point)")
     faults.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     faults.add_argument("--out", default=None, help="output folder (default runs/faults-TIME)")
     faults.add_argument("--resume", default=None, metavar="DIR",

@@ -370,6 +370,16 @@ def test_a_bad_campaign_doc_is_refused_before_any_flight(tmp_path, capsys, doc):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("value", ["1e308", "0.3", "-1", "nan"])
+def test_a_crash_clearance_a_fault_free_flight_could_break_is_refused(tmp_path, capsys, value):
+    # 1e308 was accepted: every run of the campaign then counted as crashed. The altitude
+    # check keeps a flight 0.3 m (MIN_CLEARANCE_M) over the terrain's highest point.
+    err = _refused(capsys, ["faults", "--seeds", "1", "--steps", "1", "--quiet",
+                            "--clearance", value, "--out", str(tmp_path / "o")])
+    assert "--clearance must be >= 0 m and below 0.3 m" in err
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("argv", [[*FLY, "--out", ""], ["fly", "--resume", ""],
                                   ["experiment", "--out", ""], ["faults", "--resume", ""]])
 def test_an_empty_folder_name_is_refused(capsys, argv):

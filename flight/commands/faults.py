@@ -34,6 +34,7 @@ from flight.experiments.campaign_record import (
     OutcomeLog,
 )
 from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
+from flight.mission.build import MIN_CLEARANCE_M
 from flight.output.durable import disk_full, os_error_text, write_atomic
 from flight.output.run_folder import RunFolder, open_folder, refuse_other_runs
 from twin.faults import parse_fault
@@ -56,8 +57,11 @@ def campaign_from_args(args: argparse.Namespace,
     for name, high in limits.items():
         integer(1, high=high).check(f"--{name}", value(name))
     clearance = value("clearance")
-    if not (math.isfinite(clearance) and clearance >= 0):
-        raise ConfigError(f"--clearance must be >= 0 m, got {clearance}")
+    if not (math.isfinite(clearance) and 0 <= clearance < MIN_CLEARANCE_M):
+        raise ConfigError(f"--clearance must be >= 0 m and below {MIN_CLEARANCE_M} m (the "
+                          f"clearance a mission's altitude must keep over the terrain's "
+                          f"highest point, so a fault-free flight is not a crash), "
+                          f"got {clearance:g}")
     if args.fault:
         cases = tuple(str(parse_fault(f)) for f in args.fault)
     elif recorded is not None:
