@@ -148,3 +148,32 @@ def test_a_sweep_past_the_runs_limit_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"more than the limit of {MAX_RUNS:,}" in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_sweep_the_trials_flag_brings_under_the_runs_limit_is_taken(tmp_path, capsys):
+    # 2 terrains x 3 kappas x 5 planners x the file's 10,000 trials is 300,000 runs; with
+    # --trials 2 it is 60. The file was validated (runs limit included) before the flag
+    # replaced its trials: refused.
+    from flight.cli import build_parser
+    from flight.commands.experiment import sweep_from_args
+
+    sweep = tmp_path / "sweep.toml"
+    grid = ('terrains = ["two_pits", "diagonal"]\nkappas = [1, 2, 3]\ndepths = [1]\n'
+            'planners = ["random", "sbo", "myopic", "bopomdp", "explorer"]\n')
+    sweep.write_text(grid + f"trials = {MAX_TRIALS}\n")
+    args = build_parser().parse_args(["experiment", "--sweep", str(sweep), "--trials", "2"])
+    spec = sweep_from_args(args)
+    assert spec.trials == 2 and len(spec.cells()) * len(spec.planners) * spec.trials == 60
+
+    def refusal(*flags: str) -> str:
+        capsys.readouterr()
+        assert main(["experiment", "--sweep", str(sweep), *flags, "--quiet", "--out",
+                     str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        return err
+
+    assert "more than the limit" in refusal()  # the file's own trials
+    sweep.write_text(grid + 'trials = "ten"\n')  # a bad value in the file is still named
+    assert f"{sweep}: trials must be a positive integer" in refusal("--trials", "2")
+    assert not (tmp_path / "o").exists()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 from flight.config import ConfigError, load_toml
@@ -32,6 +32,7 @@ from flight.mission.config import LEARNING_FLAGS, MissionConfig
 from flight.output.run_folder import open_folder
 
 # Flags that are a sweep file's grid axes: not allowed beside --sweep.
+SWEEP_TRIALS = next(f.metadata["rule"] for f in fields(SweepSpec) if f.name == "trials")
 GRID_FLAGS = {"terrain": "terrains", "kappa": "kappas", "depth": "depths",
               "sigma": "sigmas", "planners": "planners"}
 
@@ -71,6 +72,19 @@ def experiment_from_args(args: argparse.Namespace,
                             link=link)
 
 
+def _runs_as_given(doc: dict, args: argparse.Namespace) -> dict:
+    """The sweep file's keys with --trials in place of its own (checked first): the file is
+    validated on its own, but its runs are counted with the trials that will run."""
+    if not _given(args, "trials"):
+        return doc
+    if "trials" in doc:
+        try:
+            SWEEP_TRIALS.check("trials", doc["trials"])
+        except ConfigError as exc:
+            raise ConfigError(f"{args.sweep}: {exc}") from None
+    return {**doc, "trials": args.trials}
+
+
 def sweep_from_args(args: argparse.Namespace, base: SweepSpec | None = None) -> SweepSpec:
     """SweepSpec from --sweep FILE (or `base`, a resumed sweep) with --trials, --steps,
     --seed, --iterations, --terrain-size and --config (mission keys) over it."""
@@ -84,7 +98,7 @@ def sweep_from_args(args: argparse.Namespace, base: SweepSpec | None = None) -> 
         doc = base.to_dict()
     else:
         doc = load_toml(args.sweep)
-        SweepSpec.from_dict(doc, source=args.sweep)  # the file's own errors first
+        SweepSpec.from_dict(_runs_as_given(doc, args), source=args.sweep)  # the file's errors
     doc = dict(doc)
     for key in ("trials", "steps", "seed", "link"):
         if _given(args, key):
