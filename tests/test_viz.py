@@ -1,6 +1,7 @@
 """The rerun recording of a flight, read back with rerun's own reader."""
 
 import multiprocessing
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -80,22 +81,37 @@ def test_view_check_lists_the_recording(kinematic_run):
     assert "/world/terrain: 1 rows, static" in done.stdout
 
 
-def test_a_damaged_recording_is_one_line_for_check_and_screenshot(kinematic_run, tmp_path):
+def _view(*argv: str) -> subprocess.CompletedProcess:
+    """`bopomdp view ARGV` with no display: the viewer itself can never start."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    return subprocess.run([sys.executable, "-m", "flight.cli", "view", *argv], env=env,
+                          capture_output=True, text=True, check=False, timeout=300)
+
+
+def test_a_damaged_recording_is_one_line_for_check_screenshot_and_viewer(kinematic_run,
+                                                                        tmp_path):
     # --screenshot of random bytes drew rerun's welcome page and exited 0; --check of a
-    # recording cut short printed rerun's own WARN line before the error.
+    # recording cut short printed rerun's own WARN line before the error; `view RUN` did
+    # not read the recording at all and handed it to the viewer (here: "no display").
     garbage = tmp_path / "garbage.rrd"
     garbage.write_bytes(np.random.default_rng(0).bytes(5000))
     cut = tmp_path / "cut.rrd"
     whole = (kinematic_run / "flight.rrd").read_bytes()
     cut.write_bytes(whole[:2000])  # within its first messages: nothing readable
     for argv in ([str(garbage), "--screenshot", str(tmp_path / "shot.png")],
-                 [str(cut), "--check"]):
-        done = subprocess.run([sys.executable, "-m", "flight.cli", "view", *argv],
-                              capture_output=True, text=True, check=False, timeout=300)
+                 [str(cut), "--check"], [str(garbage)], [str(cut)]):
+        done = _view(*argv)
         assert done.returncode == 2, done.stderr
         assert done.stderr.startswith("bopomdp: error: cannot read recording"), done.stderr
         assert done.stderr.count("\n") == 1, done.stderr
     assert not (tmp_path / "shot.png").exists()
+    # Cut after its first chunks (a killed flight's: no footer), rerun's reader streams what
+    # there is, and the viewer is asked for (no display here: that refusal, not the reader's).
+    half = tmp_path / "half.rrd"
+    half.write_bytes(whole[: len(whole) // 2])
+    assert read_entities(half) and not recording_complete(half)
+    done = _view(str(half))
+    assert done.returncode == 2 and "no display to open the viewer" in done.stderr, done.stderr
 
 
 @pytest.mark.parametrize("argv", [["view", "/nonexistent/run"],

@@ -28,11 +28,11 @@ def run(args: argparse.Namespace) -> int:
     paths = recordings_of(Path(args.run))
     if not paths:
         raise ConfigError(f"no recording at {args.run} (fly with --rerun file to write one)")
-    # Read back first for a check or a picture: a damaged recording is one line, never a
-    # screenshot of rerun's welcome page with exit 0. (The viewer itself opens what it can
-    # of a recording cut short, which rerun's reader refuses: it is not checked here.)
-    checked = args.check or args.screenshot is not None
-    contents = [_entities(path) for path in paths] if checked else []
+    # Read back first, whatever is asked: a damaged recording is one line, never a
+    # screenshot of rerun's welcome page with exit 0 nor a blank viewer. rerun's reader
+    # streams a recording cut short (a killed flight's has no footer) up to its last whole
+    # chunk; what it refuses (not an .rrd, no recording in it) the viewer has nothing of.
+    contents = [_entities(path) for path in paths]
     if args.check:
         for path, entities in zip(paths, contents, strict=True):
             if len(paths) > 1:

@@ -1,5 +1,5 @@
-"""Reading a recording back with rerun's own reader (tests, `bopomdp view --check`), and
-finding a run folder's recordings."""
+"""Reading a recording back with rerun's own reader (tests, and `bopomdp view` before it
+lists, photographs or opens one), and finding a run folder's recordings."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def _import_rerun_quietly() -> None:
 def read_entities(path: Path) -> dict[str, dict]:
     """Per entity path of an .rrd file: rows per `step` value and whether it is static (has
     static rows alone: a plot's series style is static, its points are not), read with
-    rerun's own reader (for tests and `bopomdp view --check`). rerun's own log lines are off
+    rerun's own reader (for tests and `bopomdp view`). rerun's own log lines are off
     (RUST_LOG, read when rerun is first imported), so a damaged file is the caller's one
     line; only for that import, so that processes started later (a viewer) log as ever."""
     import warnings
