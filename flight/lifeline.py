@@ -15,7 +15,10 @@ dependency: prctl(2) through ctypes, and the parent's pid.
 The rerun recorder needs neither: it reads its parent's pipe, whose end closing is its
 parent's death, and it then finishes its file (flight.output.rerun_logger). The resource
 tracker of multiprocessing exits once every process holding its pipe (the parent and the
-workers) has gone.
+workers) has gone, and unlinks the named semaphores a SIGKILLed parent could not (its
+queues'); `start_resource_tracker` starts it without its UserWarning about them, which
+otherwise reached the terminal a moment after the kill ("There appear to be 5 leaked
+semaphore objects to clean up at shutdown"): cleaning them up is its job, not a fault.
 """
 
 from __future__ import annotations
@@ -66,6 +69,29 @@ def die_with_parent(parent_pid: int, from_main_thread: bool = True,
                      daemon=True).start()
 
 
+# A -W filter for the tracker's process alone (it reads PYTHONWARNINGS as it starts): its
+# UserWarnings, which are the leaked-resources report at its exit. The message cannot be
+# named instead: the filter's fields are split at ':', and the message holds one.
+TRACKER_WARNINGS = "ignore::UserWarning:multiprocessing.resource_tracker"
+
+
+def start_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker (if not running) with TRACKER_WARNINGS
+    added to PYTHONWARNINGS for its start alone; this process's filters are unchanged."""
+    from multiprocessing import resource_tracker
+
+    saved = os.environ.get("PYTHONWARNINGS")
+    os.environ["PYTHONWARNINGS"] = (f"{saved},{TRACKER_WARNINGS}" if saved
+                                    else TRACKER_WARNINGS)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        if saved is None:
+            del os.environ["PYTHONWARNINGS"]
+        else:
+            os.environ["PYTHONWARNINGS"] = saved
+
+
 def started_from_main_thread() -> bool:
     """In the parent: whether this thread is the main one (for die_with_parent)."""
     return threading.current_thread() is threading.main_thread()
@@ -86,12 +112,10 @@ def sigint_ignored() -> Iterator[None]:
     would drop a pending one: it is started before the block, where its own guard holds a
     Ctrl-C for the parent's handler. Main thread only (signal.signal's rule); elsewhere
     the block does nothing."""
+    start_resource_tracker()
     if not started_from_main_thread():
         yield
         return
-    from multiprocessing import resource_tracker
-
-    resource_tracker.ensure_running()
     mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN)

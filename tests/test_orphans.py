@@ -6,7 +6,9 @@ progress line), and the children are waited for by polling /proc."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import subprocess
 import sys
 import time
@@ -34,21 +36,39 @@ def _wait_for_line(proc: subprocess.Popen, prefix: str) -> None:
     raise AssertionError(f"the command ended before printing {prefix!r}:\n{''.join(seen)}")
 
 
+def _said_since(proc: subprocess.Popen) -> str:
+    """What the pipe holds that the test has not read (not blocking: a process started
+    after the children were listed may still hold it open)."""
+    fd = proc.stdout.fileno()
+    os.set_blocking(fd, False)
+    chunks = []
+    with contextlib.suppress(BlockingIOError):
+        while chunk := os.read(fd, 65536):
+            chunks.append(chunk)
+    return b"".join(chunks).decode(errors="replace")
+
+
 def _kill_and_check_children(proc: subprocess.Popen, expected: int,
                              within_s: float = GONE_WITHIN_S) -> set[int]:
     """SIGKILL `proc`; fail unless its `expected` or more children all exit (polled: the
-    event is the last one gone, `within_s` a bound against a hang). Their pids."""
+    event is the last one gone, `within_s` a bound against a hang), saying nothing of
+    leaked resources as they go. Their pids."""
     children = descendants(proc.pid)
     assert len(children) >= expected, children
     proc.kill()
     proc.wait()
-    proc.stdout.close()
     deadline = time.monotonic() + within_s
     while any(alive(pid) for pid in children) and time.monotonic() < deadline:
         time.sleep(0.2)
     survivors = {pid: open(f"/proc/{pid}/cmdline").read().replace("\0", " ")[:120]
                  for pid in children if alive(pid)}
     assert not survivors, f"children outlived their parent: {survivors}"
+    # multiprocessing's resource tracker, last to go, unlinks the queues' semaphores the
+    # driver could not, and printed "There appear to be 5 leaked semaphore objects to
+    # clean up at shutdown" into the terminal (flight.lifeline.start_resource_tracker).
+    said = _said_since(proc)
+    proc.stdout.close()
+    assert "leaked" not in said, said
     return children
 
 

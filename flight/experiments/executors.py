@@ -42,7 +42,12 @@ from typing import Any, Protocol
 from flight.config import ConfigError, integer, one_of, optional, setting, validate
 from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
-from flight.lifeline import die_with_parent, sigint_ignored, started_from_main_thread
+from flight.lifeline import (
+    die_with_parent,
+    sigint_ignored,
+    start_resource_tracker,
+    started_from_main_thread,
+)
 from flight.limits import MAX_RETRIES, MAX_WORKERS
 from flight.reaper import Reaper
 
@@ -215,6 +220,7 @@ class LocalExecutor:
             self._workers = {p for p in self._workers if p.is_alive()}
         self._broken = False
         if self._pool is None:
+            start_resource_tracker()  # before the pool's queues start it (warm_up)
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
                                              mp_context=get_context("spawn"),
                                              initializer=init_worker,
