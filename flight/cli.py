@@ -35,6 +35,7 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
     from flight.links.protocol import LinkError
     from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
     from flight.mission.config import MissionConfig as M
+    from flight.output.durable import os_error_line
     from flight.output.recorder import MODES
     from flight.output.run_folder import release_all
     from planner.hyper import MEAN_MODELS
@@ -394,7 +395,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError, LinkError) as exc:  # ConfigError, TerrainError, ...
         if debug:
             raise
-        message = " ".join(str(exc).split()) or type(exc).__name__
+        text = os_error_line(exc) if isinstance(exc, OSError) else str(exc)
+        message = " ".join(text.split()) or type(exc).__name__
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
     except MemoryError:

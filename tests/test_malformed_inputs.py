@@ -203,6 +203,35 @@ def test_a_resume_without_the_readings_of_its_steps_is_refused(tmp_path, capsys,
     assert (run / "summary.json").read_bytes() == summary
 
 
+@pytest.fixture(scope="module")
+def good_experiment():
+    d = Path(tempfile.mkdtemp(prefix="good-experiment-"))
+    assert main(["experiment", "--trials", "1", "--steps", "2", "--planners", "random",
+                 "--workers", "1", "--quiet", "--out", str(d / "exp")]) == 0
+    yield d / "exp"
+    shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.mark.parametrize(("command", "name"), [
+    ("fly", "summary.json"), ("fly", "belief.png"),  # written over at the end of a resume
+    ("experiment", "results/trials.jsonl"), ("experiment", "summary.json"),
+    ("experiment", "config.json")])
+def test_a_folder_in_a_files_place_is_named_in_words(tmp_path, capsys, good_run,
+                                                     good_experiment, command, name):
+    # Each was Python's own "[Errno 21] Is a directory: '.summary.json.tmp' -> ...", and
+    # the rename's temporary file was left behind.
+    run = tmp_path / "run"
+    shutil.copytree(good_run if command == "fly" else good_experiment, run)
+    (run / name).unlink()
+    (run / name).mkdir()
+    extra = ["--rerun", "off"] if command == "fly" else ["--workers", "1"]
+    err = _refused(capsys, [command, "--resume", str(run), "--quiet", *extra])
+    assert "Errno" not in err
+    assert (f"{run / name} is a folder, not a file" in err
+            or err.endswith(f"unreadable {name}: Is a directory\n")), err
+    assert not list(run.rglob(".*.tmp"))
+
+
 @SETTINGS
 @given(text=st.one_of(st.text(max_size=60),
                       st.just('{"config": {"steps": -1}, "link": "twin", "faults": []}'),

@@ -73,7 +73,10 @@ def read_plan(folder: str | Path) -> RunPlan:
     except FileNotFoundError:
         raise ConfigError(f"cannot resume {folder}: no {CONFIG_FILE} (not a run folder)") \
             from None
-    except (OSError, ValueError) as exc:
+    except OSError as exc:  # a folder in its place, say: the OS's words alone
+        raise ConfigError(f"cannot resume {folder}: unreadable {CONFIG_FILE}: "
+                          f"{exc.strerror or exc}") from None
+    except ValueError as exc:
         raise ConfigError(f"cannot resume {folder}: unreadable {CONFIG_FILE}: {exc}") \
             from None
     return RunPlan.from_record(doc, str(path))

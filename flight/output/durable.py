@@ -37,6 +37,18 @@ def os_error_text(exc: OSError) -> str:
     return f"{words} ({name})" if name else words
 
 
+def os_error_line(exc: OSError) -> str:
+    """An OSError in words for a one-line refusal: "PATH is a folder, not a file" where a
+    folder stands in a file's place (EISDIR), "PATH: the OS's words" where the OS names
+    the file, else its own text (not Python's "[Errno 21] Is a directory: 'a' -> 'b'")."""
+    if exc.strerror is None or exc.filename is None:
+        return str(exc)
+    if exc.errno == errno.EISDIR:  # a rename onto a folder names the folder second
+        return f"{exc.filename2 or exc.filename} is a folder, not a file"
+    names = exc.filename if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
+    return f"{names}: {exc.strerror}"
+
+
 class AppendLog:
     """A text file appended to record by record, each record durable before `append`
     returns. header: written first when the file is new or empty.
@@ -120,7 +132,11 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    os.replace(tmp, path)
+    try:
+        os.replace(tmp, path)
+    except OSError as exc:  # a folder in the file's place, say: the temporary goes too
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
 
 
 def jsonable(value: Any) -> Any:
