@@ -138,6 +138,25 @@ def test_malformed_mesh(tmp_path, capsys, ext, blob):
         assert status == 2 and err.startswith("bopomdp: error: ") and err.count("\n") == 1
 
 
+@pytest.mark.parametrize(("name", "text", "says"), [
+    ("noy.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n"
+     "0\n1\n2\n", "not a well-formed PLY file (no 'y' in it)"),  # was "'y'"
+    ("two.stl", "solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\n"
+     "endloop\nendfacet\nendsolid\n", "not a well-formed STL file (cannot reshape"),
+    ("flat.obj", "v 0 0\nv 1 0\nv 0 1\nf 1 2 3\n",  # trimesh's "Triangles must be (n, 3, 3)!"
+     "has vertices without three coordinates"),
+    ("folder.stl", None, "is a folder, not a file"),  # "does not exist"
+])
+def test_a_malformed_mesh_is_refused_in_our_words(tmp_path, capsys, name, text, says):
+    path = tmp_path / name
+    if text is None:
+        path.mkdir()
+    else:
+        path.write_text(text)
+    err = _refused(capsys, [*FLY, "--terrain", str(path), "--out", str(tmp_path / "o")])
+    assert says in err and str(path) in err
+
+
 # --- resume logs --------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def good_run():

@@ -365,6 +365,15 @@ def from_height_map(path: Path, size: tuple[float, float]) -> Terrain:
                    (-size[1] / 2, size[1] / 2), path.stem)
 
 
+def _malformed_mesh(path: Path, exc: Exception) -> TerrainError:
+    """trimesh's (or numpy's) refusal of a mesh file in our words, its own in brackets: a
+    missing PLY property is a bare KeyError ('y'), a short row a numpy reshape error."""
+    kind = path.suffix.lstrip(".").upper()
+    detail = (f"no {exc.args[0]!r} in it" if isinstance(exc, KeyError) and exc.args
+              else " ".join(str(exc).split()).rstrip(".!") or type(exc).__name__)
+    return TerrainError(f"cannot read mesh {path}: not a well-formed {kind} file ({detail})")
+
+
 def from_mesh(path: Path, resolution: float = 0.05) -> Terrain:
     """Rasterise a mesh by casting rays straight down on a grid over its x-y footprint;
     the footprint is re-centred on the origin. Grid nodes that miss take the lowest hit."""
@@ -375,9 +384,11 @@ def from_mesh(path: Path, resolution: float = 0.05) -> Terrain:
         # then cleaned: duplicate vertices merged, zero-area triangles removed.
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds on a malformed file
-        raise TerrainError(f"cannot read mesh {path}: {exc}") from None
+        raise _malformed_mesh(path, exc) from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise TerrainError(f"mesh {path} has no triangles")
+    if np.shape(mesh.vertices)[1:] != (3,):  # an OBJ's "v 0 0": trimesh keeps 2-D points
+        raise TerrainError(f"mesh {path} has vertices without three coordinates (x y z)")
     if not np.all(np.isfinite(mesh.vertices)):
         raise TerrainError(f"mesh {path} has vertices that are not finite numbers")
     if np.max(np.abs(mesh.vertices)) > MAX_TERRAIN_HEIGHT_M:
@@ -419,6 +430,8 @@ def make_terrain(spec: str, rng: np.random.Generator,
     path = Path(spec)
     suffix = path.suffix.lower()
     if suffix in (".npy", ".png") or suffix in MESH_SUFFIXES:
+        if path.is_dir():
+            raise TerrainError(f"terrain file {spec} is a folder, not a file")
         if not path.is_file():
             raise TerrainError(f"terrain file {spec} does not exist")
         if suffix in MESH_SUFFIXES:
