@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from collections.abc import Sequence
 from importlib import metadata
@@ -64,6 +65,11 @@ class _Parser(argparse.ArgumentParser):
     def __init__(self, *args, **kwargs) -> None:
         kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
         super().__init__(*args, **kwargs)
+        # A value that starts with a minus and a number is a value, not a flag: argparse
+        # knows only plain negative numbers, so `--terrain-size -5x5` (refused in our words
+        # when written --terrain-size=-5x5), `sitl --start -1,0` (a start west of the
+        # origin) and `--kappa -inf` were "expected one argument". No flag of ours looks so.
+        self._negative_number_matcher = re.compile(r"^-(\.?\d|inf|nan)", re.IGNORECASE)
 
     def error(self, message: str) -> NoReturn:
         raise UsageError(" ".join(message.split()))

@@ -50,6 +50,25 @@ def test_bare_command_says_what_to_type(capsys):
         assert command in line
 
 
+@pytest.mark.parametrize(("argv", "says"), [
+    (["--terrain-size", "-5x5"], "terrain_size must be two positive lengths"),
+    (["--kappa", "-inf"], "kappa must be a non-negative number"),
+])
+def test_a_value_starting_with_a_minus_reaches_its_own_check(tmp_path, capsys, argv, says):
+    # argparse took "-5x5" for a flag: "argument --terrain-size: expected one argument".
+    assert main([*FLY, *argv, "--out", str(tmp_path / "o")]) == 2
+    line = _one_error_line(capsys)
+    assert says in line and "expected one argument" not in line, line
+
+
+def test_a_start_west_of_the_origin_is_a_value():
+    from flight.cli import build_parser
+
+    # `sitl --start -1,0` was refused ("expected one argument"): a start at x = -1 m.
+    assert build_parser().parse_args(["sitl", "--start", "-1,0"]).start == "-1,0"
+    assert build_parser().parse_args(["sitl", "--start", "-.5,2"]).start == "-.5,2"
+
+
 def _help(capsys, *argv: str) -> str:
     with pytest.raises(SystemExit):
         main([*argv, "--help"])
