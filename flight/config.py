@@ -196,14 +196,22 @@ def from_mapping(cls: type, data: Mapping[str, Any], source: str = "config",
 MAX_CONFIG_BYTES = 1 << 20
 
 
+def read_capped(path: str | Path, limit: int) -> bytes | None:
+    """The bytes of the file at `path`, or None if it holds more than `limit`: one read of
+    at most limit + 1 bytes, so an endless stream (/dev/zero) never fills memory and a pipe
+    (`--config <(...)`) reads like a file. OSError if it cannot be opened or read."""
+    with Path(path).open("rb") as fh:
+        data = fh.read(limit + 1)
+    return data if len(data) <= limit else None
+
+
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file; ConfigError with a one-line message if unreadable, malformed or
     larger than MAX_CONFIG_BYTES (a pipe, `--config <(...)`, is read like a file)."""
     path = Path(path)
     try:
-        with path.open("rb") as fh:
-            data = fh.read(MAX_CONFIG_BYTES + 1)
-        if len(data) > MAX_CONFIG_BYTES:
+        data = read_capped(path, MAX_CONFIG_BYTES)
+        if data is None:
             raise ConfigError(f"{path}: more than {MAX_CONFIG_BYTES >> 20} MiB: not a "
                               f"config file")
         return tomllib.loads(data.decode("utf-8"))

@@ -177,3 +177,25 @@ def test_a_sweep_the_trials_flag_brings_under_the_runs_limit_is_taken(tmp_path, 
     sweep.write_text(grid + 'trials = "ten"\n')  # a bad value in the file is still named
     assert f"{sweep}: trials must be a positive integer" in refusal("--trials", "2")
     assert not (tmp_path / "o").exists()
+
+
+def test_a_capped_read_holds_at_most_its_limit(tmp_path):
+    # One reader for the config/sweep TOML (1 MiB) and the signing key (64 KiB).
+    import os
+    import threading
+
+    from flight.config import read_capped
+
+    path = tmp_path / "f"
+    path.write_bytes(b"x" * 10)
+    assert read_capped(path, 10) == b"x" * 10  # exactly the limit: read whole
+    assert read_capped(path, 9) is None  # one byte more: refused
+    assert read_capped("/dev/zero", 1 << 16) is None  # endless: refused after 64 KiB + 1
+    fifo = tmp_path / "pipe"  # a pipe (`--config <(...)`) reads like a file
+    os.mkfifo(fifo)
+    writer = threading.Thread(target=fifo.write_bytes, args=(b"a = 1\n",))
+    writer.start()
+    assert read_capped(fifo, 100) == b"a = 1\n"
+    writer.join()
+    with pytest.raises(IsADirectoryError):
+        read_capped(tmp_path, 100)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+from flight.config import read_capped
 from flight.links.protocol import LinkError
 
 
@@ -42,11 +43,10 @@ def load_signing_key(path: str | Path) -> bytes:
     LinkError if the file cannot be read or is empty."""
     path = Path(path)
     try:
-        with path.open("rb") as fh:  # at most 64 KiB: --signing-key /dev/zero never ends
-            data = fh.read(MAX_KEY_FILE_BYTES + 1)
+        data = read_capped(path, MAX_KEY_FILE_BYTES)  # --signing-key /dev/zero never ends
     except OSError as exc:
         raise LinkError(f"cannot read signing key {path}: {exc.strerror or exc}") from None
-    if len(data) > MAX_KEY_FILE_BYTES:
+    if data is None:
         raise LinkError(f"signing key {path} is more than {MAX_KEY_FILE_BYTES >> 10} KiB: "
                         f"not a key or passphrase file")
     if len(data) == 32:
