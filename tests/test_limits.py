@@ -99,6 +99,9 @@ def test_the_twin_readings_follow_the_rate_and_the_action_s_duration():
         MissionConfig(range_rate_hz=501.0)
     with pytest.raises(ConfigError, match="less than one reading an action"):
         MissionConfig(range_rate_hz=0.5)
+    # speed 1e308 m/s: it said "raise it to at least 1e+308 Hz", past the rate's own limit.
+    with pytest.raises(ConfigError, match="lower speed or lengthen action_length"):
+        MissionConfig(speed=1e308)
     with pytest.raises(ConfigError, match="range_rate_hz"):
         MissionConfig(range_rate_hz=0.0)
 

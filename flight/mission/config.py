@@ -223,10 +223,15 @@ class MissionConfig:
             raise ConfigError(f"range_rate_hz {self.range_rate_hz:g} is more than the limit "
                               f"of {MAX_RANGE_RATE_HZ:g} Hz (flight.limits)")
         if self.range_rate_hz * self.action_duration_s < 1:
+            need = 1 / self.action_duration_s
+            # (speed = 1e308 asked for a rate of 1e308 Hz, past the limit just above)
+            fix = (f"raise it to at least {need:g} Hz" if need <= MAX_RANGE_RATE_HZ else
+                   f"an action must last at least {1 / MAX_RANGE_RATE_HZ:g} s at its limit "
+                   f"of {MAX_RANGE_RATE_HZ:g} Hz (flight.limits): lower speed or lengthen "
+                   f"action_length")
             raise ConfigError(f"range_rate_hz {self.range_rate_hz:g} gives less than one "
                               f"reading an action of {self.action_duration_s:g} s "
-                              f"(action_length / speed): raise it to at least "
-                              f"{1 / self.action_duration_s:g} Hz")
+                              f"(action_length / speed): {fix}")
 
     @property
     def action_duration_s(self) -> float:
