@@ -209,6 +209,21 @@ def test_a_log_the_replay_does_not_reproduce_is_one_warning_and_the_log_wins(
     assert summary["steps_flown"] == 12 and summary["status"] == "completed"
 
 
+def test_a_flights_logs_without_run_json_are_never_pointed_to_resume(tmp_path, capsys,
+                                                                   kinematic_reference):
+    # A campaign run's sub-folder holds steps.csv and observations.csv alone: `fly --out`
+    # there said "continue it with --resume", which then said "no run.json".
+    out = tmp_path / "run"
+    _cut(kinematic_reference, out, 4, 5)
+    (out / "run.json").unlink()
+    before = _files(out)
+    for force in ([], ["--force"]):
+        assert main([*KINEMATIC, "--out", str(out), *force]) == 2
+        line = capsys.readouterr().err
+        assert "without its run.json" in line and "--resume" not in line, line
+        assert _files(out) == before
+
+
 def test_flags_equal_to_the_recorded_ones_are_accepted(tmp_path, capsys, kinematic_reference):
     out = tmp_path / "run"
     _cut(kinematic_reference, out, 4, 4)

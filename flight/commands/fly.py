@@ -280,6 +280,10 @@ def check_replaceable(path: Path, force: bool) -> None:
         done, why = False, "it stopped before writing summary.json"
     except (OSError, ValueError, KeyError, TypeError):
         done, why = False, "its summary.json is unreadable"
+    if not done and not (path / RUN_INFO).exists():  # a campaign run's logs, say
+        raise ConfigError(f"{path} holds a flight's logs without its {RUN_INFO} (a campaign "
+                          f"run's, or a part copied), which cannot be resumed nor replaced: "
+                          f"choose another --out")
     if not done:
         raise ConfigError(f"{path} holds a flight that did not finish ({why}): continue it "
                           f"with --resume {path}, or choose another --out")
