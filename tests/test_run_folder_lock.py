@@ -104,3 +104,25 @@ def test_a_new_run_into_another_commands_run_folder_is_refused(tmp_path, capsys,
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "holds a `bopomdp fly` run" in err, err
     assert {p.name: p.read_bytes() for p in flight.iterdir() if p.is_file()} == before
+
+
+@pytest.mark.parametrize("command", [
+    ["experiment", "--planners", "random", "--trials", "1", "--steps", "1", "--quiet"],
+    ["faults", "--seeds", "1", "--steps", "1", "--fault", "range-dropout", "--quiet"],
+], ids=["experiment", "faults"])
+def test_a_new_run_into_a_sweeps_cell_is_refused(tmp_path, capsys, command):
+    # A sweep's cell holds an experiment's files but no config.json: a new experiment there
+    # replaced the cell's summary.json, trials.csv and table1.md, exit 0; a campaign mixed
+    # its tables and sub-folders into it.
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text('terrains = ["two_pits"]\nkappas = [1]\ndepths = [1]\n'
+                     'planners = ["random"]\ntrials = 1\nsteps = 1\n')
+    assert main(["experiment", "--sweep", str(sweep), "--quiet", "--workers", "1", "--out",
+                 str(tmp_path / "sweep")]) == 0
+    (cell,) = [p for p in (tmp_path / "sweep").iterdir() if p.is_dir() and p.name != "results"]
+    before = {p.name: p.read_bytes() for p in cell.iterdir()}
+    capsys.readouterr()
+    assert main([*command, "--out", str(cell)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "trials.csv" in err and "--resume" not in err, err
+    assert {p.name: p.read_bytes() for p in cell.iterdir()} == before

@@ -43,7 +43,7 @@ from flight.experiments.trial import TrialResult, build_terrain
 from flight.mission.build import check_altitude
 from flight.output.durable import disk_full, jsonable, os_error_text, write_json
 from flight.output.progress import Progress
-from flight.output.run_folder import RunFolder, open_folder, refuse_other_runs
+from flight.output.run_folder import RUN_MARKERS, RunFolder, open_folder, refuse_other_runs
 
 Records = dict[tuple[str, str, int], dict[str, Any]]
 
@@ -143,9 +143,16 @@ def prepare_run(plan: RunPlan, out: str | Path | None, resume: bool) -> RunFolde
         check_results(plan, log, path)
     else:
         refuse_other_runs(folder, "experiment")
-        if (path / CONFIG_FILE).exists() or (path / RESULTS_FILE).exists():
-            raise ConfigError(f"{path} already holds a run: resume it with --resume {path}, "
-                              f"or choose another --out")
+        made = [n for n in RUN_MARKERS["experiment"] if (path / n).exists()]
+        if made:
+            folder.discard()  # its lock released (and the lock file, if this made it)
+            if (path / CONFIG_FILE).exists() or (path / RESULTS_FILE).exists():
+                raise ConfigError(f"{path} already holds a run: resume it with --resume "
+                                  f"{path}, or choose another --out")
+            # A sweep's cell: a new experiment replaced its summary.json and tables.
+            raise ConfigError(f"{path} holds an experiment's {made[0]} without its "
+                              f"{CONFIG_FILE} (a sweep's cell, say), which cannot be resumed: "
+                              f"choose another --out")
     return folder
 
 

@@ -52,7 +52,8 @@ def lock_folder(path: Path) -> bool:
 # The files by which each command's run folder is known: a command refuses to start a new
 # run in a folder holding another's (an experiment's summary.json once replaced a flight's).
 RUN_MARKERS = {"fly": ("run.json", "steps.csv", "observations.csv"),
-               "experiment": ("config.json", "results"),
+               # trials.csv and table1.md: a sweep's cell, which has no config.json
+               "experiment": ("config.json", "results", "trials.csv", "table1.md"),
                "faults": ("campaign.json", "runs.jsonl")}
 
 
