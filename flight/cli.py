@@ -105,8 +105,8 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help=f"a generator ({TERRAINS}), a .npy/.png height map (with "
                         f"--terrain-size) or an .stl/.obj/.ply mesh (default {terrain})")
     p.add_argument("--terrain-size", default=None, metavar="WxD",
-                   help="extent in metres, e.g. 20x20 (default: the generator's, 10x10; 3x3 "
-                        "for props)")
+                   help="extent in metres, e.g. 20x20, of a generator or height map (a "
+                        "mesh has its own; default: the generator's, 10x10; 3x3 for props)")
     p.add_argument("--steps", type=int, default=None,
                    help=f"actions per flight (default {steps})")
     p.add_argument("--kappa", type=float, default=None,

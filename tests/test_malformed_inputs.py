@@ -157,6 +157,19 @@ def test_a_malformed_mesh_is_refused_in_our_words(tmp_path, capsys, name, text, 
     assert says in err and str(path) in err
 
 
+def test_a_terrain_size_for_a_mesh_is_refused_not_ignored(tmp_path, capsys):
+    # A 6 x 6 m box flown with --terrain-size 50x50: run.json recorded 50 x 50, the flight
+    # was over the mesh's own 6 x 6 m.
+    import trimesh
+
+    path = tmp_path / "box.stl"
+    trimesh.creation.box(extents=(6, 6, 0.5)).export(path)
+    err = _refused(capsys, [*FLY, "--terrain", str(path), "--terrain-size", "50x50",
+                            "--out", str(tmp_path / "o")])
+    assert "has its own footprint" in err
+    assert main([*FLY, "--terrain", str(path), "--out", str(tmp_path / "o")]) == 0
+
+
 # --- resume logs --------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def good_run():

@@ -435,6 +435,10 @@ def make_terrain(spec: str, rng: np.random.Generator,
         if not path.is_file():
             raise TerrainError(f"terrain file {spec} does not exist")
         if suffix in MESH_SUFFIXES:
+            if size is not None:  # it was recorded in run.json and silently not used
+                raise TerrainError(f"mesh {spec} has its own footprint: a terrain size "
+                                   f"({size[0]:g} x {size[1]:g} m) applies to generators "
+                                   f"and height maps only")
             return from_mesh(path)
         if size is None:
             raise TerrainError(f"height map {spec} needs --terrain-size WIDTHxDEPTH (metres)")
