@@ -1,8 +1,9 @@
 """The commands' exit statuses, in one place so that each means one thing to a user's
 script whichever command returns it (README, "The commands").
 
-EXIT_PARTIAL      a flight whose results are whole but whose rerun recording failed, or an
-                  experiment some of whose runs failed after their retries;
+EXIT_PARTIAL      a flight whose results are whole but whose rerun recording failed, an
+                  experiment some of whose runs failed after their retries, or a campaign
+                  a lost worker stopped (what finished is saved; `--resume` goes on);
 EXIT_USAGE        bad input: one line `bopomdp: error: ...`, nothing run;
 EXIT_SAFE_STOP    stopped safely: a flight's failsafe (link lost, too low, geofence, a full
                   disk), or an experiment or campaign a full disk stopped; what finished is

@@ -119,3 +119,38 @@ def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
         assert resumed.returncode == 0, resumed.stderr
         for name in TABLES:
             assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+
+
+def test_a_killed_campaign_worker_is_one_line_and_the_campaign_resumes(tmp_path, capsys):
+    # The OOM killer (here: SIGKILL) taking a worker broke the pool: BrokenProcessPool's
+    # traceback, exit 1. The event: the first run's first logged step (its worker is up).
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from flight.exits import EXIT_PARTIAL
+    from tests.support import ROOT, descendants
+
+    out = tmp_path / "killed"
+    first = out / case_folder(None, 0) / "steps.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *CAMPAIGN, "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    while csv_rows(first) < 2:
+        assert proc.poll() is None, proc.stderr.read()
+        time.sleep(0.01)
+    # The pool's workers (the driver's other child is multiprocessing's resource tracker).
+    workers = [p for p in descendants(proc.pid)
+               if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text()]
+    assert workers
+    for pid in workers:
+        os.kill(pid, signal.SIGKILL)
+    err = proc.communicate()[1]
+    assert proc.returncode == EXIT_PARTIAL, err
+    assert err.count("\n") == 1 and "a campaign worker died" in err, err
+    assert f"bopomdp faults --resume {out}" in err and not (out / "faults.csv").exists()
+    assert main(["faults", "--resume", str(out), "--workers", "1", "--quiet"]) == 0
+    capsys.readouterr()
+    assert len(_outcomes(out)) == 3 and (out / "faults.csv").exists()

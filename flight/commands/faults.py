@@ -12,12 +12,13 @@ import math
 import shlex
 import sys
 import time
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
 
 from flight.config import ConfigError, integer
-from flight.exits import EXIT_SAFE_STOP
+from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.experiments.campaign import (
     COLUMNS,
     default_cases,
@@ -121,6 +122,11 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
             print(f"faults: interrupted; every finished run is saved in {out} (continue "
                   f"with: bopomdp faults --resume {out})", file=sys.stderr)
             raise
+        except BrokenProcessPool:  # a worker killed (the OOM killer, say): was a traceback
+            print(f"bopomdp: error: a campaign worker died mid-run (killed: out of memory?); "
+                  f"every finished run is saved in {out}; continue with: bopomdp faults "
+                  f"--resume {out}", file=sys.stderr)
+            return EXIT_PARTIAL
         finally:
             log.close()
         return _write_tables(args, argv, cases, outcomes, seeds, out, time.perf_counter() - t0)
