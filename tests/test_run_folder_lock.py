@@ -126,3 +126,32 @@ def test_a_new_run_into_a_sweeps_cell_is_refused(tmp_path, capsys, command):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "trials.csv" in err and "--resume" not in err, err
     assert {p.name: p.read_bytes() for p in cell.iterdir()} == before
+
+
+WRITER = """
+import sys
+from flight.output.durable import write_atomic
+for _ in range(100):
+    write_atomic(sys.argv[1], sys.argv[2] * 200_000)
+"""
+
+
+def test_two_processes_writing_one_file_atomically_both_succeed_whole(tmp_path):
+    # A file outside any run folder's lock (a --screenshot PNG, a --doc page) written by two
+    # commands at once: their shared temporary was truncated and renamed under each other
+    # ("No such file or directory" in 56 and 68 of 200 writes of 2 MB, and a window in which
+    # one's half-written file is renamed into place).
+    import subprocess
+    import sys
+
+    from tests.support import ROOT
+
+    target = tmp_path / "shared.md"
+    writers = [subprocess.Popen([sys.executable, "-c", WRITER, str(target), tag], cwd=ROOT,
+                                stderr=subprocess.PIPE, text=True) for tag in "AB"]
+    for proc in writers:
+        err = proc.communicate()[1]
+        assert proc.returncode == 0, err
+    text = target.read_text()
+    assert text in ("A" * 200_000, "B" * 200_000)
+    assert [p.name for p in tmp_path.iterdir()] == ["shared.md"]  # no temporary left

@@ -118,9 +118,12 @@ def can_write_file(path: str | Path) -> bool:
 
 
 def write_atomic(path: str | Path, data: str | bytes) -> None:
-    """Write a whole file via a temporary sibling and a rename (never half-written)."""
+    """Write a whole file via a temporary sibling and a rename (never half-written). The
+    temporary is this process's own: two commands writing one file outside a run folder
+    (`view --screenshot`, `faults --doc`) once shared it, and one renamed the other's half
+    file into place, or failed to find its own."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with tmp.open("wb") as fh:
             fh.write(data.encode() if isinstance(data, str) else data)
