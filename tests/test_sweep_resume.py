@@ -268,3 +268,37 @@ def test_the_readmes_sweep_files_are_valid_sweeps(path, monkeypatch):
     for cell in cells:
         terrain = cell.config.mission.terrain
         assert ":" in terrain or "." not in terrain or (ROOT / terrain).is_file(), terrain
+
+
+def test_a_resume_over_a_changed_height_map_is_refused(tmp_path, capsys):
+    # Its trials.jsonl cut to the first trial (as a kill leaves it), the map scaled by 0.2:
+    # the resume flew trial 1 on the new map and wrote tables of both, exit 0.
+    import numpy as np
+
+    terrain = tmp_path / "map.npy"
+    np.save(terrain, 0.5 * np.load(ROOT / "examples" / "heldout.npy"))
+    out = tmp_path / "exp"
+    argv = ["experiment", "--terrain", str(terrain), "--terrain-size", "10x10", "--trials",
+            "2", "--steps", "2", "--planners", "random", "--workers", "1", "--quiet"]
+    assert main([*argv, "--out", str(out)]) == 0
+    log = out / RESULTS_FILE
+    first = log.read_text().splitlines()[0] + "\n"
+    log.write_text(first)
+    np.save(terrain, 0.2 * np.load(terrain))
+    capsys.readouterr()
+    assert main(["experiment", "--resume", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"the terrain file {terrain} has changed" in err, err
+    assert log.read_text() == first
+    # The map as it was: the resume goes on; so does one of a config.json without the
+    # digests (an older version's: not checked).
+    np.save(terrain, 0.5 * np.load(ROOT / "examples" / "heldout.npy"))
+    assert main(["experiment", "--resume", str(out), "--quiet"]) == 0
+    assert len(log.read_text().splitlines()) == 2
+    log.write_text(first)
+    doc = json.loads((out / "config.json").read_text())
+    assert list(doc["terrain_files"]) == [str(terrain)]
+    del doc["terrain_files"]
+    (out / "config.json").write_text(json.dumps(doc))
+    assert main(["experiment", "--resume", str(out), "--quiet"]) == 0
+    assert len(log.read_text().splitlines()) == 2

@@ -3,6 +3,7 @@ config.json, so that `--resume DIR` alone rebuilds it."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +15,35 @@ from flight.experiments.executors import Job
 
 FORMAT = "bopomdp-run/1"
 CONFIG_FILE = "config.json"
+
+
+def terrain_digests(cells) -> dict[str, str]:
+    """The SHA-256 of every terrain file (height map, mesh) the cells fly, by the name
+    their missions give it: a resume over a file changed since would mix two maps."""
+    out = {}
+    for cell in cells:
+        name = cell.config.mission.terrain
+        if name not in out and Path(name).is_file():
+            digest = hashlib.sha256()
+            with Path(name).open("rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    digest.update(block)
+            out[name] = digest.hexdigest()
+    return out
+
+
+def check_terrain_files(doc: dict[str, Any], plan: RunPlan, folder: Path) -> None:
+    """ConfigError if a terrain file config.json (`doc`) recorded has changed (a config.json
+    of an older version, without the digests, is not checked)."""
+    recorded = doc.get("terrain_files")
+    if not isinstance(recorded, dict):
+        return
+    now = terrain_digests(plan.cells)
+    for name, digest in recorded.items():
+        if now.get(name) != digest:
+            raise ConfigError(f"cannot resume {folder}: the terrain file {name} has changed "
+                              f"(or gone) since the run started (its SHA-256 differs): the "
+                              f"runs left would fly another map than the runs done")
 
 
 def _as_json(value: Any) -> Any:
@@ -39,10 +69,12 @@ class RunPlan:
 
     def record(self) -> dict[str, Any]:
         """config.json's content."""
+        files = {"terrain_files": terrain_digests(self.cells)}
         if self.sweep is not None:
-            return {"format": FORMAT, "kind": "sweep", "sweep": _as_json(self.sweep.to_dict())}
+            return {"format": FORMAT, "kind": "sweep", "sweep": _as_json(self.sweep.to_dict()),
+                    **files}
         return {"format": FORMAT, "kind": "experiment",
-                "experiment": _as_json(self.cells[0].config.record())}
+                "experiment": _as_json(self.cells[0].config.record()), **files}
 
     @classmethod
     def from_record(cls, doc: dict[str, Any], source: str) -> RunPlan:
@@ -79,4 +111,6 @@ def read_plan(folder: str | Path) -> RunPlan:
     except ValueError as exc:
         raise ConfigError(f"cannot resume {folder}: unreadable {CONFIG_FILE}: {exc}") \
             from None
-    return RunPlan.from_record(doc, str(path))
+    plan = RunPlan.from_record(doc, str(path))
+    check_terrain_files(doc, plan, Path(folder))
+    return plan
