@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -89,27 +90,33 @@ def test_experiment_resume_of_a_held_folder_is_refused(tmp_path, capsys):
         proc.wait()
 
 
-@pytest.mark.parametrize("command", [
+NEW_RUNS = pytest.mark.parametrize("command", [
     ["experiment", "--planners", "random", "--trials", "1", "--steps", "1", "--quiet"],
     ["faults", "--seeds", "1", "--steps", "1", "--fault", "range-dropout", "--quiet"],
 ], ids=["experiment", "faults"])
+
+
+def _refused_into(folder: Path, command: list[str], capsys) -> str:
+    """`command --out folder` refused in one line, every file of the folder as it was."""
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert main([*command, "--out", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before
+    return err
+
+
+@NEW_RUNS
 def test_a_new_run_into_another_commands_run_folder_is_refused(tmp_path, capsys, command):
     # An experiment into a finished flight's folder replaced its summary.json (and a
     # campaign mixed its tables into it), exit 0: the flight's result was lost.
     flight = tmp_path / "flight"
     assert main([*FLY, "--steps", "2", "--out", str(flight)]) == 0
-    before = {p.name: p.read_bytes() for p in flight.iterdir() if p.is_file()}
-    capsys.readouterr()
-    assert main([*command, "--out", str(flight)]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "holds a `bopomdp fly` run" in err, err
-    assert {p.name: p.read_bytes() for p in flight.iterdir() if p.is_file()} == before
+    assert "holds a `bopomdp fly` run" in _refused_into(flight, command, capsys)
 
 
-@pytest.mark.parametrize("command", [
-    ["experiment", "--planners", "random", "--trials", "1", "--steps", "1", "--quiet"],
-    ["faults", "--seeds", "1", "--steps", "1", "--fault", "range-dropout", "--quiet"],
-], ids=["experiment", "faults"])
+@NEW_RUNS
 def test_a_new_run_into_a_sweeps_cell_is_refused(tmp_path, capsys, command):
     # A sweep's cell holds an experiment's files but no config.json: a new experiment there
     # replaced the cell's summary.json, trials.csv and table1.md, exit 0; a campaign mixed
@@ -120,12 +127,9 @@ def test_a_new_run_into_a_sweeps_cell_is_refused(tmp_path, capsys, command):
     assert main(["experiment", "--sweep", str(sweep), "--quiet", "--workers", "1", "--out",
                  str(tmp_path / "sweep")]) == 0
     (cell,) = [p for p in (tmp_path / "sweep").iterdir() if p.is_dir() and p.name != "results"]
-    before = {p.name: p.read_bytes() for p in cell.iterdir()}
-    capsys.readouterr()
-    assert main([*command, "--out", str(cell)]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "trials.csv" in err and "--resume" not in err, err
-    assert {p.name: p.read_bytes() for p in cell.iterdir()} == before
+    err = _refused_into(cell, command, capsys)
+    assert "trials.csv" in err and "--resume" not in err, err
+    assert not (cell / ".lock").exists()  # a refusal leaves no lock file of its own
 
 
 WRITER = """
