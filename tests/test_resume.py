@@ -224,6 +224,32 @@ def test_a_flights_logs_without_run_json_are_never_pointed_to_resume(tmp_path, c
         assert _files(out) == before
 
 
+def test_a_resume_over_a_changed_height_map_is_refused(tmp_path, capsys):
+    # It flew on over the new map (a replay warning blaming "another machine or version"),
+    # exit 0: the flight's first steps on one map, its last and its RMSE on another.
+    import numpy as np
+
+    terrain = tmp_path / "map.npy"
+    heights = 0.5 * np.load(Path(__file__).resolve().parents[1] / "examples" / "heldout.npy")
+    np.save(terrain, heights)
+    whole = tmp_path / "whole"
+    assert main([*KINEMATIC, "--terrain", str(terrain), "--terrain-size", "10x10", "--steps",
+                 "6", "--out", str(whole)]) == 0
+    out = tmp_path / "run"
+    _cut(whole, out, 3, 3)
+    before = _files(out)
+    np.save(terrain, 0.2 * heights)
+    capsys.readouterr()
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"the terrain file {terrain} has changed" in err, err
+    assert _files(out) == before
+    np.save(terrain, heights)  # as it was: the resume flies the rest
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
+    capsys.readouterr()
+    assert_same_flight(out, whole)
+
+
 def test_flags_equal_to_the_recorded_ones_are_accepted(tmp_path, capsys, kinematic_reference):
     out = tmp_path / "run"
     _cut(kinematic_reference, out, 4, 4)

@@ -27,7 +27,13 @@ import numpy as np
 from flight.config import ConfigError, known_keys, load_toml, record_differences, reject_unknown
 from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.links.protocol import DroneLink
-from flight.mission.build import build_planner, check_altitude, make_learner, mission_terrain
+from flight.mission.build import (
+    build_planner,
+    check_altitude,
+    make_learner,
+    mission_terrain,
+    terrain_digest,
+)
 from flight.mission.config import MissionConfig
 from flight.mission.defence import DefenceConfig
 from flight.mission.guard import MissionGuard
@@ -202,6 +208,11 @@ def resumed_config(args, info: dict[str, Any], flags: dict[str, Any],
     if faults and [str(f) for f in faults] != [str(f) for f in recorded_faults]:
         diffs.append(f"faults ({[str(f) for f in recorded_faults]} recorded, "
                      f"{[str(f) for f in faults]} now)")
+    if "terrain_sha256" in info and info["terrain_sha256"] != terrain_digest(recorded.terrain):
+        # (it flew on, its replay warning blaming "another machine or version")
+        raise ConfigError(f"cannot resume {args.resume}: the terrain file {recorded.terrain} "
+                          f"has changed (or gone) since the flight started (its SHA-256 "
+                          f"differs): the steps left would fly another map")
     if diffs:
         raise ConfigError(f"cannot resume {args.resume}: the flags change {'; '.join(diffs)} "
                           f"(a resumed flight is the recorded one: fly a changed one into "
@@ -337,7 +348,8 @@ def _fly(args, plan: FlightPlan, folder: RunFolder, process: RecorderProcess | N
     learner = make_learner(config, learning_stream(config.seed, 0, index))
     if plan.resume is None:
         write_run_info(out, {"config": config.to_dict(), "link": plan.link.kind,
-                             "faults": [str(f) for f in plan.faults]})
+                             "faults": [str(f) for f in plan.faults],
+                             "terrain_sha256": terrain_digest(config.terrain)})
     recorder = FlightRecorder(plan.viz, altitude=config.altitude, process=process)
     try:
         with contextlib.ExitStack() as stack:

@@ -3,7 +3,6 @@ config.json, so that `--resume DIR` alone rebuilds it."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +11,7 @@ from typing import Any
 from flight.config import ConfigError
 from flight.experiments.config import Cell, ExperimentConfig, SweepSpec
 from flight.experiments.executors import Job
+from flight.mission.build import terrain_digest
 
 FORMAT = "bopomdp-run/1"
 CONFIG_FILE = "config.json"
@@ -19,17 +19,9 @@ CONFIG_FILE = "config.json"
 
 def terrain_digests(cells) -> dict[str, str]:
     """The SHA-256 of every terrain file (height map, mesh) the cells fly, by the name
-    their missions give it: a resume over a file changed since would mix two maps."""
-    out = {}
-    for cell in cells:
-        name = cell.config.mission.terrain
-        if name not in out and Path(name).is_file():
-            digest = hashlib.sha256()
-            with Path(name).open("rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    digest.update(block)
-            out[name] = digest.hexdigest()
-    return out
+    their missions give it (terrain_digest)."""
+    names = dict.fromkeys(cell.config.mission.terrain for cell in cells)
+    return {name: digest for name in names if (digest := terrain_digest(name)) is not None}
 
 
 def check_terrain_files(doc: dict[str, Any], plan: RunPlan, folder: Path) -> None:

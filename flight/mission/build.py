@@ -3,6 +3,9 @@ the flight altitude clears the terrain."""
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 
 from flight.mission.config import MissionConfig
@@ -69,6 +72,19 @@ def terrain_spec(spec: str, seed: int) -> tuple[str, int]:
         raise MissionError(f"terrain {spec!r}: the seed after ':' must be a non-negative "
                            f"integer")
     return name, int(own)
+
+
+def terrain_digest(terrain: str) -> str | None:
+    """The SHA-256 (hex) of the terrain file a mission names (a height map, a mesh); None
+    for a generator's name: a resume over a file changed since would fly another map."""
+    path = Path(terrain)
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def mission_terrain(config: MissionConfig) -> Terrain:
