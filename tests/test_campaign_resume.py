@@ -9,6 +9,8 @@ import csv
 import json
 from pathlib import Path
 
+import pytest
+
 from flight.cli import main
 from flight.experiments.campaign import case_folder
 from flight.experiments.campaign_record import OUTCOMES_FILE
@@ -154,3 +156,19 @@ def test_a_killed_campaign_worker_is_one_line_and_the_campaign_resumes(tmp_path,
     assert main(["faults", "--resume", str(out), "--workers", "1", "--quiet"]) == 0
     capsys.readouterr()
     assert len(_outcomes(out)) == 3 and (out / "faults.csv").exists()
+
+
+def test_a_campaign_recorded_with_a_clearance_now_refused_still_resumes(tmp_path):
+    # --clearance is now below 0.3 m; a campaign an older version started with 0.5 goes on
+    # with the threshold it was started with (the spec, not a flag, gives it).
+    from argparse import Namespace
+
+    from flight.commands.faults import campaign_from_args
+    from flight.experiments.campaign_record import CampaignSpec
+
+    recorded = CampaignSpec(("wind-gust:start=4,duration=3,strength=2",), 1, 1, 5, 2, 0.5)
+    flags = Namespace(seeds=None, steps=None, iterations=None, depth=None, clearance=None,
+                      fault=None)
+    assert campaign_from_args(flags, recorded).clearance == 0.5
+    with pytest.raises(ValueError, match="below 0.3 m"):
+        campaign_from_args(Namespace(**{**vars(flags), "clearance": 0.5}), recorded)

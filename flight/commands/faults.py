@@ -58,7 +58,10 @@ def campaign_from_args(args: argparse.Namespace,
     for name, high in limits.items():
         integer(1, high=high).check(f"--{name}", value(name))
     clearance = value("clearance")
-    if not (math.isfinite(clearance) and 0 <= clearance < MIN_CLEARANCE_M):
+    # A resumed campaign keeps the threshold it was started with (an older version took
+    # any finite one >= 0): the bound is for a new value.
+    high = MIN_CLEARANCE_M if args.clearance is not None or recorded is None else math.inf
+    if not (math.isfinite(clearance) and 0 <= clearance < high):
         raise ConfigError(f"--clearance must be >= 0 m and below {MIN_CLEARANCE_M} m (the "
                           f"clearance a mission's altitude must keep over the terrain's "
                           f"highest point, so a fault-free flight is not a crash), "
