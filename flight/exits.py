@@ -5,9 +5,10 @@ EXIT_PARTIAL      a flight whose results are whole but whose rerun recording fai
                   experiment some of whose runs failed after their retries, or a campaign
                   a lost worker stopped (what finished is saved; `--resume` goes on);
 EXIT_USAGE        bad input: one line `bopomdp: error: ...`, nothing run;
-EXIT_SAFE_STOP    stopped safely: a flight's failsafe (link lost, too low, geofence, a full
-                  disk), or an experiment or campaign a full disk stopped; what finished is
-                  saved and `--resume` goes on once the cause is gone;
+EXIT_SAFE_STOP    stopped safely: a flight's failsafe (link lost, too low, geofence, a full,
+                  read-only or failing disk), or an experiment or campaign such a disk
+                  stopped; what finished is saved and `--resume` goes on once the cause is
+                  gone;
 EXIT_INTERRUPTED  Ctrl-C (128 + SIGINT, what a shell reports for one).
 """
 

@@ -8,11 +8,14 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
+import pytest
 import trimesh
 
 from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
@@ -230,3 +233,65 @@ def test_a_full_disk_stops_an_experiment_safely_and_it_resumes(tmp_path):
         assert resumed.returncode == 0, resumed.stderr
         for file in EXPERIMENT_FILES:
             assert (out / file).read_bytes() == (tmp_path / "full" / file).read_bytes(), file
+
+
+@pytest.fixture
+def failing_disk(tmp_path):
+    """(folder, trigger): a 32 MB ext4 filesystem on a loop device mounted errors=remount-ro,
+    and its sysfs trigger_fs_error, a write to which makes the kernel remount it read-only
+    at once, as after a disk error (ext4's default on many systems). Needs root and loop
+    devices; skipped without them (RLIMIT_FSIZE, the other tests' disk, cannot make EROFS)."""
+    if os.geteuid() != 0 or not shutil.which("mkfs.ext4") or not shutil.which("losetup"):
+        pytest.skip("a read-only remount needs root, mkfs.ext4 and losetup")
+    image, folder = tmp_path / "disk.img", tmp_path / "disk"
+    folder.mkdir()
+    with image.open("wb") as fh:
+        fh.truncate(32 << 20)
+    made = subprocess.run(["mkfs.ext4", "-q", "-F", str(image)], capture_output=True)
+    mounted = made.returncode == 0 and subprocess.run(
+        ["mount", "-o", "loop,errors=remount-ro", str(image), str(folder)],
+        capture_output=True).returncode == 0
+    if not mounted:
+        pytest.skip("no loop device to mount an ext4 image on")
+    try:
+        device = subprocess.run(["losetup", "-j", str(image)], capture_output=True, text=True,
+                                check=True).stdout.split(":")[0]
+        yield folder, Path(f"/sys/fs/ext4/{Path(device).name}/trigger_fs_error")
+    finally:
+        subprocess.run(["umount", str(folder)], check=False)
+
+
+def test_a_disk_turned_read_only_mid_flight_is_the_full_disk_failsafe(tmp_path, failing_disk):
+    # It was a plain OSError: one line "steps.csv: Read-only file system", exit 2, and the
+    # vehicle held, then left to the link's close instead of landed.
+    folder, trigger = failing_disk
+    fly = ["fly", "--link", "kinematic", "--steps", "8", "--config", small_mission(tmp_path),
+           "--rerun", "off", "--quiet"]
+    full = limited_bopomdp([*fly, "--out", str(tmp_path / "full")])
+    assert full.returncode == 0, full.stderr
+    run = folder / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *fly, "--out", str(run)],
+                            cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE,
+                            text=True)
+    while len(_rows(run / "steps.csv") if (run / "steps.csv").exists() else []) < 3:
+        assert proc.poll() is None, proc.stderr.read()  # the event: two steps logged
+        time.sleep(0.01)
+    trigger.write_text("test_full_disk: read-only mid-flight\n")
+    err = proc.communicate()[1]
+    assert proc.returncode == EXIT_SAFE_STOP, err
+    line = _one_line(err)
+    assert "failsafe disk_full" in line and "Read-only file system (EROFS)" in line, line
+    assert "landed" in line and "kept" in line and "once the disk takes writes again" in line
+    # Every row written before is whole, and --resume of a copy on a good disk flies the
+    # rest: the uninterrupted flight's files.
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    wall = ("planning_time_s", "fit_time_s")
+    reference = _rows(tmp_path / "full" / "steps.csv")
+    assert _without(_rows(copy / "steps.csv"), wall) == _without(
+        reference, wall)[:len(_rows(copy / "steps.csv"))]
+    resumed = limited_bopomdp(["fly", "--resume", str(copy), "--rerun", "off", "--quiet"])
+    assert resumed.returncode == 0, resumed.stderr
+    assert ((copy / "observations.csv").read_bytes()
+            == (tmp_path / "full" / "observations.csv").read_bytes())
+    assert _without(_rows(copy / "steps.csv"), wall) == _without(reference, wall)

@@ -36,7 +36,13 @@ from flight.experiments.campaign_record import (
 )
 from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.mission.build import MIN_CLEARANCE_M
-from flight.output.durable import disk_full, os_error_text, write_atomic
+from flight.output.durable import (
+    disk_refused,
+    disk_words,
+    os_error_text,
+    refused_errno,
+    write_atomic,
+)
 from flight.output.run_folder import RunFolder, open_folder, refuse_other_runs
 from twin.faults import parse_fault
 
@@ -134,7 +140,7 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
             log.close()
         return _write_tables(args, argv, cases, outcomes, seeds, out, time.perf_counter() - t0)
     except OSError as exc:
-        if not disk_full(exc):
+        if not disk_refused(exc):
             raise
         return _disk_full(exc, out)
 
@@ -145,8 +151,9 @@ def _disk_full(exc: OSError, out: Path) -> int:
     # A run's own logs (flight.experiments.campaign.run_one) say which file, in their words.
     what = (exc.strerror if exc.filename is None
             else f"writing {Path(exc.filename).name}: {os_error_text(exc)}")
-    print(f"bopomdp: error: a full disk stopped the campaign: {what}; every finished run is "
-          f"saved in {out}; continue with: bopomdp faults --resume {out} once there is space",
+    stopped, when = disk_words(refused_errno(what) if exc.filename is None else exc.errno)
+    print(f"bopomdp: error: {stopped} stopped the campaign: {what}; every finished run is "
+          f"saved in {out}; continue with: bopomdp faults --resume {out} {when}",
           file=sys.stderr)
     return EXIT_SAFE_STOP
 

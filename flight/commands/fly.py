@@ -37,7 +37,6 @@ from flight.mission.build import (
 from flight.mission.config import MissionConfig
 from flight.mission.defence import DefenceConfig
 from flight.mission.guard import MissionGuard
-from flight.mission.logs import DISK_FULL_ERRNOS
 from flight.mission.loop import OBSERVATIONS_FILE, STEPS_FILE, MissionResult, run_mission
 from flight.mission.resume import (
     RUN_INFO,
@@ -48,7 +47,13 @@ from flight.mission.resume import (
 )
 from flight.mission.streams import learning_stream, mission_streams, planner_index
 from flight.output import pictures
-from flight.output.durable import os_error_text, write_json
+from flight.output.durable import (
+    DISK_REFUSED_ERRNOS,
+    disk_words,
+    os_error_text,
+    refused_errno,
+    write_json,
+)
 from flight.output.mission_viz import MissionViz
 from flight.output.recorder import (
     MODES,
@@ -412,7 +417,7 @@ def _write_results(out: Path, result: MissionResult, plan: FlightPlan, link: Dro
         try:
             write(out / name)
         except OSError as exc:
-            if exc.errno not in DISK_FULL_ERRNOS:
+            if exc.errno not in DISK_REFUSED_ERRNOS:
                 raise
             refused[name] = os_error_text(exc)
     return refused
@@ -437,7 +442,8 @@ def _exit_status(result: MissionResult, out: Path, refused: dict[str, str],
         else:
             name, error = next(iter(refused.items()))
             cause = f"failsafe disk_full: writing {name}: {error}"
-        resume = (f"; resume with --resume {out} once there is space"
+        when = disk_words(refused_errno(cause))[1]
+        resume = (f"; resume with --resume {out} {when}"
                   if result.status == "disk_full" or refused else "")
         landed = "" if cause.endswith("landed") else "; landed"  # link_lost says it already
         print(f"bopomdp: error: {cause}{landed}; {_kept(out, refused)}{recording}{resume}",

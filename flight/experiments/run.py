@@ -41,7 +41,7 @@ from flight.experiments.results import (
 )
 from flight.experiments.trial import TrialResult, build_terrain
 from flight.mission.build import check_altitude
-from flight.output.durable import disk_full, jsonable, os_error_text, write_json
+from flight.output.durable import disk_refused, disk_words, jsonable, os_error_text, write_json
 from flight.output.progress import Progress
 from flight.output.run_folder import RUN_MARKERS, RunFolder, open_folder, refuse_other_runs
 
@@ -201,12 +201,13 @@ def run_plan(plan: RunPlan, out: str | Path | None, options: RunOptions | None =
         try:
             record_plan(plan, out)
         except OSError as exc:
-            if not disk_full(exc):
+            if not disk_refused(exc):
                 raise
             if not resume:
                 folder.discard()
-            raise DiskFullStop(f"a full disk stopped the experiment before its first run: "
-                               f"writing {CONFIG_FILE}: {os_error_text(exc)}") from None
+            raise DiskFullStop(f"{disk_words(exc.errno)[0]} stopped the experiment before "
+                               f"its first run: writing {CONFIG_FILE}: {os_error_text(exc)}") \
+                from None
         log = ResultsLog(out / RESULTS_FILE)
         stack.callback(log.close)
         t0 = time.perf_counter()
@@ -218,23 +219,24 @@ def run_plan(plan: RunPlan, out: str | Path | None, options: RunOptions | None =
                              f"{out} (continue with: bopomdp experiment --resume {out})\n")
             raise
         except OSError as exc:
-            if not disk_full(exc):
+            if not disk_refused(exc):
                 raise
             raise _stopped(exc, RESULTS_FILE, out, "every finished run is saved") from None
         wall = time.perf_counter() - t0
     try:
         return out, _write_outputs(plan, out, records, wall, workers, options)
     except OSError as exc:
-        if not disk_full(exc):
+        if not disk_refused(exc):
             raise
         name = Path(exc.filename).name if exc.filename else "the experiment's files"
         raise _stopped(exc, name, out, f"every run is saved in {RESULTS_FILE}") from None
 
 
 def _stopped(exc: OSError, name: str | Path, out: Path, kept: str) -> DiskFullStop:
-    return DiskFullStop(f"a full disk stopped the experiment: writing {name}: "
+    what, when = disk_words(exc.errno)
+    return DiskFullStop(f"{what} stopped the experiment: writing {name}: "
                         f"{os_error_text(exc)}; {kept} in {out}; continue with: bopomdp "
-                        f"experiment --resume {out} once there is space")
+                        f"experiment --resume {out} {when}")
 
 
 def _write_outputs(plan: RunPlan, out: Path, records: Records, wall: float, workers: int,

@@ -32,7 +32,7 @@ from pathlib import Path
 
 from flight.links.failsafe import FailsafeError
 from flight.links.protocol import RangeSamples
-from flight.output.durable import DISK_FULL_ERRNOS, AppendLog, os_error_text, write_atomic
+from flight.output.durable import DISK_REFUSED_ERRNOS, AppendLog, os_error_text, write_atomic
 from planner.actions import Pose
 
 OBSERVATION_COLUMNS = ("step", "t", "x", "y", "z", "range_m", "valid")
@@ -50,8 +50,9 @@ class LogMismatch(ValueError):
 
 
 class DiskFull(FailsafeError):
-    """A log could not be written: the disk (or the file-size limit, or the quota) is full.
-    The refused rows were cut back; what was written before is whole."""
+    """A log could not be written: the disk (or the file-size limit, or the quota) is full,
+    or it turned read-only or failing (DISK_REFUSED_ERRNOS: the same failsafe, its errno in
+    the message). The refused rows were cut back; what was written before is whole."""
 
     status = "disk_full"
 
@@ -61,7 +62,7 @@ def _append(log: AppendLog, text: str) -> None:
     try:
         log.append(text)
     except OSError as exc:
-        if exc.errno not in DISK_FULL_ERRNOS:
+        if exc.errno not in DISK_REFUSED_ERRNOS:  # full, read-only, failing
             raise
         raise DiskFull(f"writing {log.path.name}: {os_error_text(exc)}") from None
 

@@ -23,11 +23,30 @@ from flight.config import ConfigError
 
 # What a full disk looks like to a write: no space, past the file-size limit, past a quota.
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+# A disk that stops taking writes: full, remounted read-only (ext4's errors=remount-ro after
+# a disk error, the default of many systems) or failing (EIO). Each stops a run the same
+# way: safely, everything written before whole, resumable once the disk takes writes.
+DISK_REFUSED_ERRNOS = (*DISK_FULL_ERRNOS, errno.EROFS, errno.EIO)
 
 
-def disk_full(exc: BaseException) -> bool:
-    """Whether `exc` is a write refused by a full disk (DISK_FULL_ERRNOS)."""
-    return isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS
+def disk_refused(exc: BaseException) -> bool:
+    """Whether `exc` is a write the disk refused (DISK_REFUSED_ERRNOS)."""
+    return isinstance(exc, OSError) and exc.errno in DISK_REFUSED_ERRNOS
+
+
+def refused_errno(text: str) -> int:
+    """The DISK_REFUSED_ERRNOS member whose name os_error_text put in `text` (ENOSPC if none:
+    a failsafe's reason carries the errno only in its words)."""
+    return next((e for e in DISK_REFUSED_ERRNOS if f"({errno.errorcode[e]})" in text),
+                errno.ENOSPC)
+
+
+def disk_words(err: int) -> tuple[str, str]:
+    """(what stopped the run, when it can go on) for a refused write's errno."""
+    if err in DISK_FULL_ERRNOS:
+        return "a full disk", "once there is space"
+    what = "a read-only disk" if err == errno.EROFS else "a disk error"
+    return what, "once the disk takes writes again"
 
 
 def os_error_text(exc: OSError) -> str:
