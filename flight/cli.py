@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from collections.abc import Sequence
 from importlib import metadata
@@ -35,6 +36,7 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
     from flight.links.protocol import LinkError
     from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
     from flight.mission.config import MissionConfig as M
+    from flight.output.durable import os_error_line
     from flight.output.recorder import MODES
     from flight.output.run_folder import release_all
     from planner.hyper import MEAN_MODELS
@@ -63,6 +65,11 @@ class _Parser(argparse.ArgumentParser):
     def __init__(self, *args, **kwargs) -> None:
         kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
         super().__init__(*args, **kwargs)
+        # A value that starts with a minus and a number is a value, not a flag: argparse
+        # knows only plain negative numbers, so `--terrain-size -5x5` (refused in our words
+        # when written --terrain-size=-5x5), `sitl --start -1,0` (a start west of the
+        # origin) and `--kappa -inf` were "expected one argument". No flag of ours looks so.
+        self._negative_number_matcher = re.compile(r"^-(\.?\d|inf|nan)", re.IGNORECASE)
 
     def error(self, message: str) -> NoReturn:
         raise UsageError(" ".join(message.split()))
@@ -98,8 +105,8 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help=f"a generator ({TERRAINS}), a .npy/.png height map (with "
                         f"--terrain-size) or an .stl/.obj/.ply mesh (default {terrain})")
     p.add_argument("--terrain-size", default=None, metavar="WxD",
-                   help="extent in metres, e.g. 20x20 (default: the generator's, 10x10; 3x3 "
-                        "for props)")
+                   help="extent in metres, e.g. 20x20, of a generator or height map (a "
+                        "mesh has its own; default: the generator's, 10x10; 3x3 for props)")
     p.add_argument("--steps", type=int, default=None,
                    help=f"actions per flight (default {steps})")
     p.add_argument("--kappa", type=float, default=None,
@@ -308,7 +315,8 @@ def _faults_parser(sub) -> None:
                              "two strengths, plus a 30 s tracking loss)")
     faults.add_argument("--clearance", type=float, default=None,
                         help="a true clearance over the terrain below this is a crash, m "
-                             "(default 0.15: the frame's half height plus margin)")
+                             "(default 0.15: the frame's half height plus margin; below "
+                             "0.3, what the altitude keeps over the highest point)")
     faults.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     faults.add_argument("--out", default=None, help="output folder (default runs/faults-TIME)")
     faults.add_argument("--resume", default=None, metavar="DIR",
@@ -397,7 +405,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError, LinkError) as exc:  # ConfigError, TerrainError, ...
         if debug:
             raise
-        message = " ".join(str(exc).split()) or type(exc).__name__
+        text = os_error_line(exc) if isinstance(exc, OSError) else str(exc)
+        message = " ".join(text.split()) or type(exc).__name__
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
     except MemoryError:

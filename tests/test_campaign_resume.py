@@ -9,6 +9,8 @@ import csv
 import json
 from pathlib import Path
 
+import pytest
+
 from flight.cli import main
 from flight.experiments.campaign import case_folder
 from flight.experiments.campaign_record import OUTCOMES_FILE
@@ -119,3 +121,54 @@ def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
         assert resumed.returncode == 0, resumed.stderr
         for name in TABLES:
             assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+
+
+def test_a_killed_campaign_worker_is_one_line_and_the_campaign_resumes(tmp_path, capsys):
+    # The OOM killer (here: SIGKILL) taking a worker broke the pool: BrokenProcessPool's
+    # traceback, exit 1. The event: the first run's first logged step (its worker is up).
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from flight.exits import EXIT_PARTIAL
+    from tests.support import ROOT, descendants
+
+    out = tmp_path / "killed"
+    first = out / case_folder(None, 0) / "steps.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *CAMPAIGN, "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    while csv_rows(first) < 2:
+        assert proc.poll() is None, proc.stderr.read()
+        time.sleep(0.01)
+    # The pool's workers (the driver's other child is multiprocessing's resource tracker).
+    workers = [p for p in descendants(proc.pid)
+               if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text()]
+    assert workers
+    for pid in workers:
+        os.kill(pid, signal.SIGKILL)
+    err = proc.communicate()[1]
+    assert proc.returncode == EXIT_PARTIAL, err
+    assert err.count("\n") == 1 and "a campaign worker died" in err, err
+    assert f"bopomdp faults --resume {out}" in err and not (out / "faults.csv").exists()
+    assert main(["faults", "--resume", str(out), "--workers", "1", "--quiet"]) == 0
+    capsys.readouterr()
+    assert len(_outcomes(out)) == 3 and (out / "faults.csv").exists()
+
+
+def test_a_campaign_recorded_with_a_clearance_now_refused_still_resumes(tmp_path):
+    # --clearance is now below 0.3 m; a campaign an older version started with 0.5 goes on
+    # with the threshold it was started with (the spec, not a flag, gives it).
+    from argparse import Namespace
+
+    from flight.commands.faults import campaign_from_args
+    from flight.experiments.campaign_record import CampaignSpec
+
+    recorded = CampaignSpec(("wind-gust:start=4,duration=3,strength=2",), 1, 1, 5, 2, 0.5)
+    flags = Namespace(seeds=None, steps=None, iterations=None, depth=None, clearance=None,
+                      fault=None)
+    assert campaign_from_args(flags, recorded).clearance == 0.5
+    with pytest.raises(ValueError, match="below 0.3 m"):
+        campaign_from_args(Namespace(**{**vars(flags), "clearance": 0.5}), recorded)

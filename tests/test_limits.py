@@ -99,6 +99,9 @@ def test_the_twin_readings_follow_the_rate_and_the_action_s_duration():
         MissionConfig(range_rate_hz=501.0)
     with pytest.raises(ConfigError, match="less than one reading an action"):
         MissionConfig(range_rate_hz=0.5)
+    # speed 1e308 m/s: it said "raise it to at least 1e+308 Hz", past the rate's own limit.
+    with pytest.raises(ConfigError, match="lower speed or lengthen action_length"):
+        MissionConfig(speed=1e308)
     with pytest.raises(ConfigError, match="range_rate_hz"):
         MissionConfig(range_rate_hz=0.0)
 
@@ -148,3 +151,54 @@ def test_a_sweep_past_the_runs_limit_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"more than the limit of {MAX_RUNS:,}" in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_sweep_the_trials_flag_brings_under_the_runs_limit_is_taken(tmp_path, capsys):
+    # 2 terrains x 3 kappas x 5 planners x the file's 10,000 trials is 300,000 runs; with
+    # --trials 2 it is 60. The file was validated (runs limit included) before the flag
+    # replaced its trials: refused.
+    from flight.cli import build_parser
+    from flight.commands.experiment import sweep_from_args
+
+    sweep = tmp_path / "sweep.toml"
+    grid = ('terrains = ["two_pits", "diagonal"]\nkappas = [1, 2, 3]\ndepths = [1]\n'
+            'planners = ["random", "sbo", "myopic", "bopomdp", "explorer"]\n')
+    sweep.write_text(grid + f"trials = {MAX_TRIALS}\n")
+    args = build_parser().parse_args(["experiment", "--sweep", str(sweep), "--trials", "2"])
+    spec = sweep_from_args(args)
+    assert spec.trials == 2 and len(spec.cells()) * len(spec.planners) * spec.trials == 60
+
+    def refusal(*flags: str) -> str:
+        capsys.readouterr()
+        assert main(["experiment", "--sweep", str(sweep), *flags, "--quiet", "--out",
+                     str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        return err
+
+    assert "more than the limit" in refusal()  # the file's own trials
+    sweep.write_text(grid + 'trials = "ten"\n')  # a bad value in the file is still named
+    assert f"{sweep}: trials must be a positive integer" in refusal("--trials", "2")
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_capped_read_holds_at_most_its_limit(tmp_path):
+    # One reader for the config/sweep TOML (1 MiB) and the signing key (64 KiB).
+    import os
+    import threading
+
+    from flight.config import read_capped
+
+    path = tmp_path / "f"
+    path.write_bytes(b"x" * 10)
+    assert read_capped(path, 10) == b"x" * 10  # exactly the limit: read whole
+    assert read_capped(path, 9) is None  # one byte more: refused
+    assert read_capped("/dev/zero", 1 << 16) is None  # endless: refused after 64 KiB + 1
+    fifo = tmp_path / "pipe"  # a pipe (`--config <(...)`) reads like a file
+    os.mkfifo(fifo)
+    writer = threading.Thread(target=fifo.write_bytes, args=(b"a = 1\n",))
+    writer.start()
+    assert read_capped(fifo, 100) == b"a = 1\n"
+    writer.join()
+    with pytest.raises(IsADirectoryError):
+        read_capped(tmp_path, 100)

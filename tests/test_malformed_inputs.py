@@ -142,6 +142,38 @@ def test_malformed_mesh(tmp_path, capsys, ext, blob):
         assert status == 2 and err.startswith("bopomdp: error: ") and err.count("\n") == 1
 
 
+@pytest.mark.parametrize(("name", "text", "says"), [
+    ("noy.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n"
+     "0\n1\n2\n", "not a well-formed PLY file (no 'y' in it)"),  # was "'y'"
+    ("two.stl", "solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\n"
+     "endloop\nendfacet\nendsolid\n", "not a well-formed STL file (cannot reshape"),
+    ("flat.obj", "v 0 0\nv 1 0\nv 0 1\nf 1 2 3\n",  # trimesh's "Triangles must be (n, 3, 3)!"
+     "has vertices without three coordinates"),
+    ("folder.stl", None, "is a folder, not a file"),  # "does not exist"
+])
+def test_a_malformed_mesh_is_refused_in_our_words(tmp_path, capsys, name, text, says):
+    path = tmp_path / name
+    if text is None:
+        path.mkdir()
+    else:
+        path.write_text(text)
+    err = _refused(capsys, [*FLY, "--terrain", str(path), "--out", str(tmp_path / "o")])
+    assert says in err and str(path) in err
+
+
+def test_a_terrain_size_for_a_mesh_is_refused_not_ignored(tmp_path, capsys):
+    # A 6 x 6 m box flown with --terrain-size 50x50: run.json recorded 50 x 50, the flight
+    # was over the mesh's own 6 x 6 m.
+    import trimesh
+
+    path = tmp_path / "box.stl"
+    trimesh.creation.box(extents=(6, 6, 0.5)).export(path)
+    err = _refused(capsys, [*FLY, "--terrain", str(path), "--terrain-size", "50x50",
+                            "--out", str(tmp_path / "o")])
+    assert "has its own footprint" in err
+    assert main([*FLY, "--terrain", str(path), "--out", str(tmp_path / "o")]) == 0
+
+
 # --- resume logs --------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def good_run():
@@ -205,6 +237,35 @@ def test_a_resume_without_the_readings_of_its_steps_is_refused(tmp_path, capsys,
     err = _refused(capsys, ["fly", "--resume", str(run), "--quiet", "--rerun", "off"])
     assert "observations.csv is missing or empty" in err
     assert (run / "summary.json").read_bytes() == summary
+
+
+@pytest.fixture(scope="module")
+def good_experiment():
+    d = Path(tempfile.mkdtemp(prefix="good-experiment-"))
+    assert main(["experiment", "--trials", "1", "--steps", "2", "--planners", "random",
+                 "--workers", "1", "--quiet", "--out", str(d / "exp")]) == 0
+    yield d / "exp"
+    shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.mark.parametrize(("command", "name"), [
+    ("fly", "summary.json"), ("fly", "belief.png"),  # written over at the end of a resume
+    ("experiment", "results/trials.jsonl"), ("experiment", "summary.json"),
+    ("experiment", "config.json")])
+def test_a_folder_in_a_files_place_is_named_in_words(tmp_path, capsys, good_run,
+                                                     good_experiment, command, name):
+    # Each was Python's own "[Errno 21] Is a directory: '.summary.json.tmp' -> ...", and
+    # the rename's temporary file was left behind.
+    run = tmp_path / "run"
+    shutil.copytree(good_run if command == "fly" else good_experiment, run)
+    (run / name).unlink()
+    (run / name).mkdir()
+    extra = ["--rerun", "off"] if command == "fly" else ["--workers", "1"]
+    err = _refused(capsys, [command, "--resume", str(run), "--quiet", *extra])
+    assert "Errno" not in err
+    assert (f"{run / name} is a folder, not a file" in err
+            or err.endswith(f"unreadable {name}: Is a directory\n")), err
+    assert not list(run.rglob(".*.tmp"))
 
 
 @SETTINGS
@@ -371,6 +432,16 @@ def test_a_bad_campaign_doc_is_refused_before_any_flight(tmp_path, capsys, doc):
     (tmp_path / "plain.md").write_text("no campaign markers here\n")
     _refused(capsys, ["faults", "--seeds", "1", "--steps", "1", "--quiet", "--doc",
                       doc.format(tmp=tmp_path), "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("value", ["1e308", "0.3", "-1", "nan"])
+def test_a_crash_clearance_a_fault_free_flight_could_break_is_refused(tmp_path, capsys, value):
+    # 1e308 was accepted: every run of the campaign then counted as crashed. The altitude
+    # check keeps a flight 0.3 m (MIN_CLEARANCE_M) over the terrain's highest point.
+    err = _refused(capsys, ["faults", "--seeds", "1", "--steps", "1", "--quiet",
+                            "--clearance", value, "--out", str(tmp_path / "o")])
+    assert "--clearance must be >= 0 m and below 0.3 m" in err
     assert not (tmp_path / "o").exists()
 
 

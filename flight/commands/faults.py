@@ -12,12 +12,13 @@ import math
 import shlex
 import sys
 import time
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
 
 from flight.config import ConfigError, integer
-from flight.exits import EXIT_SAFE_STOP
+from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.experiments.campaign import (
     COLUMNS,
     default_cases,
@@ -34,7 +35,14 @@ from flight.experiments.campaign_record import (
     OutcomeLog,
 )
 from flight.limits import MAX_DEPTH, MAX_ITERATIONS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
-from flight.output.durable import disk_full, os_error_text, write_atomic
+from flight.mission.build import MIN_CLEARANCE_M
+from flight.output.durable import (
+    disk_refused,
+    disk_words,
+    os_error_text,
+    refused_errno,
+    write_atomic,
+)
 from flight.output.run_folder import RunFolder, open_folder, refuse_other_runs
 from twin.faults import parse_fault
 
@@ -56,8 +64,14 @@ def campaign_from_args(args: argparse.Namespace,
     for name, high in limits.items():
         integer(1, high=high).check(f"--{name}", value(name))
     clearance = value("clearance")
-    if not (math.isfinite(clearance) and clearance >= 0):
-        raise ConfigError(f"--clearance must be >= 0 m, got {clearance}")
+    # A resumed campaign keeps the threshold it was started with (an older version took
+    # any finite one >= 0): the bound is for a new value.
+    high = MIN_CLEARANCE_M if args.clearance is not None or recorded is None else math.inf
+    if not (math.isfinite(clearance) and 0 <= clearance < high):
+        raise ConfigError(f"--clearance must be >= 0 m and below {MIN_CLEARANCE_M} m (the "
+                          f"clearance a mission's altitude must keep over the terrain's "
+                          f"highest point, so a fault-free flight is not a crash), "
+                          f"got {clearance:g}")
     if args.fault:
         cases = tuple(str(parse_fault(f)) for f in args.fault)
     elif recorded is not None:
@@ -117,11 +131,16 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
             print(f"faults: interrupted; every finished run is saved in {out} (continue "
                   f"with: bopomdp faults --resume {out})", file=sys.stderr)
             raise
+        except BrokenProcessPool:  # a worker killed (the OOM killer, say): was a traceback
+            print(f"bopomdp: error: a campaign worker died mid-run (killed: out of memory?); "
+                  f"every finished run is saved in {out}; continue with: bopomdp faults "
+                  f"--resume {out}", file=sys.stderr)
+            return EXIT_PARTIAL
         finally:
             log.close()
         return _write_tables(args, argv, cases, outcomes, seeds, out, time.perf_counter() - t0)
     except OSError as exc:
-        if not disk_full(exc):
+        if not disk_refused(exc):
             raise
         return _disk_full(exc, out)
 
@@ -132,8 +151,9 @@ def _disk_full(exc: OSError, out: Path) -> int:
     # A run's own logs (flight.experiments.campaign.run_one) say which file, in their words.
     what = (exc.strerror if exc.filename is None
             else f"writing {Path(exc.filename).name}: {os_error_text(exc)}")
-    print(f"bopomdp: error: a full disk stopped the campaign: {what}; every finished run is "
-          f"saved in {out}; continue with: bopomdp faults --resume {out} once there is space",
+    stopped, when = disk_words(refused_errno(what) if exc.filename is None else exc.errno)
+    print(f"bopomdp: error: {stopped} stopped the campaign: {what}; every finished run is "
+          f"saved in {out}; continue with: bopomdp faults --resume {out} {when}",
           file=sys.stderr)
     return EXIT_SAFE_STOP
 

@@ -27,11 +27,16 @@ import numpy as np
 from flight.config import ConfigError, known_keys, load_toml, record_differences, reject_unknown
 from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.links.protocol import DroneLink
-from flight.mission.build import build_planner, check_altitude, make_learner, mission_terrain
+from flight.mission.build import (
+    build_planner,
+    check_altitude,
+    make_learner,
+    mission_terrain,
+    terrain_digest,
+)
 from flight.mission.config import MissionConfig
 from flight.mission.defence import DefenceConfig
 from flight.mission.guard import MissionGuard
-from flight.mission.logs import DISK_FULL_ERRNOS
 from flight.mission.loop import OBSERVATIONS_FILE, STEPS_FILE, MissionResult, run_mission
 from flight.mission.resume import (
     RUN_INFO,
@@ -42,7 +47,13 @@ from flight.mission.resume import (
 )
 from flight.mission.streams import learning_stream, mission_streams, planner_index
 from flight.output import pictures
-from flight.output.durable import os_error_text, write_json
+from flight.output.durable import (
+    DISK_REFUSED_ERRNOS,
+    disk_words,
+    os_error_text,
+    refused_errno,
+    write_json,
+)
 from flight.output.mission_viz import MissionViz
 from flight.output.recorder import (
     MODES,
@@ -202,6 +213,11 @@ def resumed_config(args, info: dict[str, Any], flags: dict[str, Any],
     if faults and [str(f) for f in faults] != [str(f) for f in recorded_faults]:
         diffs.append(f"faults ({[str(f) for f in recorded_faults]} recorded, "
                      f"{[str(f) for f in faults]} now)")
+    if "terrain_sha256" in info and info["terrain_sha256"] != terrain_digest(recorded.terrain):
+        # (it flew on, its replay warning blaming "another machine or version")
+        raise ConfigError(f"cannot resume {args.resume}: the terrain file {recorded.terrain} "
+                          f"has changed (or gone) since the flight started (its SHA-256 "
+                          f"differs): the steps left would fly another map")
     if diffs:
         raise ConfigError(f"cannot resume {args.resume}: the flags change {'; '.join(diffs)} "
                           f"(a resumed flight is the recorded one: fly a changed one into "
@@ -280,6 +296,10 @@ def check_replaceable(path: Path, force: bool) -> None:
         done, why = False, "it stopped before writing summary.json"
     except (OSError, ValueError, KeyError, TypeError):
         done, why = False, "its summary.json is unreadable"
+    if not done and not (path / RUN_INFO).exists():  # a campaign run's logs, say
+        raise ConfigError(f"{path} holds a flight's logs without its {RUN_INFO} (a campaign "
+                          f"run's, or a part copied), which cannot be resumed nor replaced: "
+                          f"choose another --out")
     if not done:
         raise ConfigError(f"{path} holds a flight that did not finish ({why}): continue it "
                           f"with --resume {path}, or choose another --out")
@@ -333,7 +353,8 @@ def _fly(args, plan: FlightPlan, folder: RunFolder, process: RecorderProcess | N
     learner = make_learner(config, learning_stream(config.seed, 0, index))
     if plan.resume is None:
         write_run_info(out, {"config": config.to_dict(), "link": plan.link.kind,
-                             "faults": [str(f) for f in plan.faults]})
+                             "faults": [str(f) for f in plan.faults],
+                             "terrain_sha256": terrain_digest(config.terrain)})
     recorder = FlightRecorder(plan.viz, altitude=config.altitude, process=process)
     try:
         with contextlib.ExitStack() as stack:
@@ -396,7 +417,7 @@ def _write_results(out: Path, result: MissionResult, plan: FlightPlan, link: Dro
         try:
             write(out / name)
         except OSError as exc:
-            if exc.errno not in DISK_FULL_ERRNOS:
+            if exc.errno not in DISK_REFUSED_ERRNOS:
                 raise
             refused[name] = os_error_text(exc)
     return refused
@@ -421,7 +442,8 @@ def _exit_status(result: MissionResult, out: Path, refused: dict[str, str],
         else:
             name, error = next(iter(refused.items()))
             cause = f"failsafe disk_full: writing {name}: {error}"
-        resume = (f"; resume with --resume {out} once there is space"
+        when = disk_words(refused_errno(cause))[1]
+        resume = (f"; resume with --resume {out} {when}"
                   if result.status == "disk_full" or refused else "")
         landed = "" if cause.endswith("landed") else "; landed"  # link_lost says it already
         print(f"bopomdp: error: {cause}{landed}; {_kept(out, refused)}{recording}{resume}",

@@ -46,6 +46,7 @@ from flight.lifeline import (
     die_with_parent,
     ignore_ctrl_c,
     sigint_ignored,
+    start_resource_tracker,
     started_from_main_thread,
 )
 from flight.limits import MAX_RETRIES, MAX_WORKERS
@@ -221,6 +222,7 @@ class LocalExecutor:
             self._workers = {p for p in self._workers if p.is_alive()}
         self._broken = False
         if self._pool is None:
+            start_resource_tracker()  # before the pool's queues start it (warm_up)
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
                                              mp_context=get_context("spawn"),
                                              initializer=init_worker,

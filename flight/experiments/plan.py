@@ -11,9 +11,31 @@ from typing import Any
 from flight.config import ConfigError
 from flight.experiments.config import Cell, ExperimentConfig, SweepSpec
 from flight.experiments.executors import Job
+from flight.mission.build import terrain_digest
 
 FORMAT = "bopomdp-run/1"
 CONFIG_FILE = "config.json"
+
+
+def terrain_digests(cells) -> dict[str, str]:
+    """The SHA-256 of every terrain file (height map, mesh) the cells fly, by the name
+    their missions give it (terrain_digest)."""
+    names = dict.fromkeys(cell.config.mission.terrain for cell in cells)
+    return {name: digest for name in names if (digest := terrain_digest(name)) is not None}
+
+
+def check_terrain_files(doc: dict[str, Any], plan: RunPlan, folder: Path) -> None:
+    """ConfigError if a terrain file config.json (`doc`) recorded has changed (a config.json
+    of an older version, without the digests, is not checked)."""
+    recorded = doc.get("terrain_files")
+    if not isinstance(recorded, dict):
+        return
+    now = terrain_digests(plan.cells)
+    for name, digest in recorded.items():
+        if now.get(name) != digest:
+            raise ConfigError(f"cannot resume {folder}: the terrain file {name} has changed "
+                              f"(or gone) since the run started (its SHA-256 differs): the "
+                              f"runs left would fly another map than the runs done")
 
 
 def _as_json(value: Any) -> Any:
@@ -39,10 +61,12 @@ class RunPlan:
 
     def record(self) -> dict[str, Any]:
         """config.json's content."""
+        files = {"terrain_files": terrain_digests(self.cells)}
         if self.sweep is not None:
-            return {"format": FORMAT, "kind": "sweep", "sweep": _as_json(self.sweep.to_dict())}
+            return {"format": FORMAT, "kind": "sweep", "sweep": _as_json(self.sweep.to_dict()),
+                    **files}
         return {"format": FORMAT, "kind": "experiment",
-                "experiment": _as_json(self.cells[0].config.record())}
+                "experiment": _as_json(self.cells[0].config.record()), **files}
 
     @classmethod
     def from_record(cls, doc: dict[str, Any], source: str) -> RunPlan:
@@ -73,7 +97,12 @@ def read_plan(folder: str | Path) -> RunPlan:
     except FileNotFoundError:
         raise ConfigError(f"cannot resume {folder}: no {CONFIG_FILE} (not a run folder)") \
             from None
-    except (OSError, ValueError) as exc:
+    except OSError as exc:  # a folder in its place, say: the OS's words alone
+        raise ConfigError(f"cannot resume {folder}: unreadable {CONFIG_FILE}: "
+                          f"{exc.strerror or exc}") from None
+    except ValueError as exc:
         raise ConfigError(f"cannot resume {folder}: unreadable {CONFIG_FILE}: {exc}") \
             from None
-    return RunPlan.from_record(doc, str(path))
+    plan = RunPlan.from_record(doc, str(path))
+    check_terrain_files(doc, plan, Path(folder))
+    return plan

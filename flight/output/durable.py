@@ -23,11 +23,30 @@ from flight.config import ConfigError
 
 # What a full disk looks like to a write: no space, past the file-size limit, past a quota.
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+# A disk that stops taking writes: full, remounted read-only (ext4's errors=remount-ro after
+# a disk error, the default of many systems) or failing (EIO). Each stops a run the same
+# way: safely, everything written before whole, resumable once the disk takes writes.
+DISK_REFUSED_ERRNOS = (*DISK_FULL_ERRNOS, errno.EROFS, errno.EIO)
 
 
-def disk_full(exc: BaseException) -> bool:
-    """Whether `exc` is a write refused by a full disk (DISK_FULL_ERRNOS)."""
-    return isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS
+def disk_refused(exc: BaseException) -> bool:
+    """Whether `exc` is a write the disk refused (DISK_REFUSED_ERRNOS)."""
+    return isinstance(exc, OSError) and exc.errno in DISK_REFUSED_ERRNOS
+
+
+def refused_errno(text: str) -> int:
+    """The DISK_REFUSED_ERRNOS member whose name os_error_text put in `text` (ENOSPC if none:
+    a failsafe's reason carries the errno only in its words)."""
+    return next((e for e in DISK_REFUSED_ERRNOS if f"({errno.errorcode[e]})" in text),
+                errno.ENOSPC)
+
+
+def disk_words(err: int) -> tuple[str, str]:
+    """(what stopped the run, when it can go on) for a refused write's errno."""
+    if err in DISK_FULL_ERRNOS:
+        return "a full disk", "once there is space"
+    what = "a read-only disk" if err == errno.EROFS else "a disk error"
+    return what, "once the disk takes writes again"
 
 
 def os_error_text(exc: OSError) -> str:
@@ -35,6 +54,18 @@ def os_error_text(exc: OSError) -> str:
     name = errno.errorcode.get(exc.errno, str(exc.errno)) if exc.errno else ""
     words = exc.strerror or str(exc) or type(exc).__name__
     return f"{words} ({name})" if name else words
+
+
+def os_error_line(exc: OSError) -> str:
+    """An OSError in words for a one-line refusal: "PATH is a folder, not a file" where a
+    folder stands in a file's place (EISDIR), "PATH: the OS's words" where the OS names
+    the file, else its own text (not Python's "[Errno 21] Is a directory: 'a' -> 'b'")."""
+    if exc.strerror is None or exc.filename is None:
+        return str(exc)
+    if exc.errno == errno.EISDIR:  # a rename onto a folder names the folder second
+        return f"{exc.filename2 or exc.filename} is a folder, not a file"
+    names = exc.filename if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
+    return f"{names}: {exc.strerror}"
 
 
 class AppendLog:
@@ -106,9 +137,12 @@ def can_write_file(path: str | Path) -> bool:
 
 
 def write_atomic(path: str | Path, data: str | bytes) -> None:
-    """Write a whole file via a temporary sibling and a rename (never half-written)."""
+    """Write a whole file via a temporary sibling and a rename (never half-written). The
+    temporary is this process's own: two commands writing one file outside a run folder
+    (`view --screenshot`, `faults --doc`) once shared it, and one renamed the other's half
+    file into place, or failed to find its own."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with tmp.open("wb") as fh:
             fh.write(data.encode() if isinstance(data, str) else data)
@@ -120,7 +154,11 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    os.replace(tmp, path)
+    try:
+        os.replace(tmp, path)
+    except OSError as exc:  # a folder in the file's place, say: the temporary goes too
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
 
 
 def jsonable(value: Any) -> Any:
