@@ -143,7 +143,9 @@ def test_no_rejected_reading_reaches_the_belief(tmp_path, min_height):
     link = make_twin_link(terrain, config.altitude, sensor_rng,
                           faults=[parse_fault("range-spikes:3,6,1"),
                                   parse_fault("range-stuck:8,2,1")],
-                          failsafe=FailsafeConfig(min_height_agl=min_height))
+                          # One low reading is enough here (the default wants two in a
+                          # row): the test is of the cut step's log, not of the trigger.
+                          failsafe=FailsafeConfig(min_height_agl=min_height, low_readings=1))
     readings = []
     result = run_mission(config, link, build_planner(config, planner_rng), terrain, start_rng,
                          out_dir=tmp_path, defence=DefenceConfig(),

@@ -5,13 +5,19 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pytest
 
 os.environ["MAVLINK20"] = "1"
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from flight.links.failsafe import FailsafeConfig, Geofence, TelemetryFilter  # noqa: E402
+from flight.links.failsafe import (  # noqa: E402
+    FailsafeConfig,
+    Geofence,
+    LowHeightWatch,
+    TelemetryFilter,
+)
 from tests.support import sitl_vehicle_on_a_sink  # noqa: E402
 
 # PX4's OFFBOARD as DO_SET_MODE carries it: (base mode, main mode, sub mode), pymavlink's.
@@ -24,6 +30,33 @@ def test_geofence_grows_the_area_by_the_margin():
     assert not fence.contains(np.array([6.1, 0.0, 3.0]))
     assert not fence.contains(np.array([0.0, 0.0, 25.0]))  # above the 20 m ceiling
     assert not fence.contains(np.array([np.nan, 0.0, 3.0]))
+
+
+def _fires(readings, **limits) -> list[bool]:
+    watch = LowHeightWatch(FailsafeConfig(**limits))
+    return [watch.feed(t, h, usable) for t, h, usable in readings]
+
+
+def test_the_minimum_height_failsafe_needs_readings_in_a_row():
+    # (time s, range m, usable): a lone 0.1 m spike among 1 m readings does not fire it;
+    # two usable readings in a row under 0.3 m do, on the second.
+    lone = [(0.0, 1.0, True), (0.05, 0.1, True), (0.1, 1.0, True), (0.15, 0.1, True)]
+    assert _fires(lone) == [False] * 4
+    assert _fires(lone, low_readings=1) == [False, True, False, False]  # once only
+    pair = [(0.0, 1.0, True), (0.05, 0.2, True), (0.1, 0.29, True), (0.15, 0.1, True)]
+    assert _fires(pair) == [False, False, True, False]
+    # An unusable reading between two low ones neither counts nor breaks the run; a reading
+    # at exactly the minimum is not under it.
+    assert _fires([(0.0, 0.2, True), (0.05, 0.2, False), (0.1, 0.2, True)]) == [False,
+                                                                              False, True]
+    assert _fires([(0.0, 0.3, True), (0.05, 0.3, True)]) == [False, False]
+    # A reading fed again (the MAVLink link re-reads its buffer at every check) is one
+    # reading, not two.
+    assert _fires([(0.0, 0.2, True), (0.0, 0.2, True)]) == [False, False]
+    assert _fires(pair, min_height_agl=0.0) == [False] * 4  # 0: off
+    for bad in (0, 1.5, -1):
+        with pytest.raises(ValueError, match="low_readings"):
+            FailsafeConfig(low_readings=bad)
 
 
 def test_invalid_and_stuck_ranges_are_rejected_and_counted():

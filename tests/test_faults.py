@@ -144,8 +144,8 @@ def test_no_fault_leaves_the_flight_bit_for_bit(hills, healthy):
 
 # --- the minimum-height failsafe through `bopomdp fly` -------------------------------------
 def test_fly_stops_on_a_low_reading_lands_and_exits_3(tmp_path, capsys):
-    # 1 m over flat ground, every reading spiked from 4 s: the first downward spike under the
-    # 0.3 m minimum height stops the mission in its second action (seed 0).
+    # 1 m over flat ground, every reading spiked from 4 s: the first two downward spikes in a
+    # row under the 0.3 m minimum height stop the mission (seed 0).
     np.save(tmp_path / "flat.npy", np.zeros((21, 21)))
     (tmp_path / "low.toml").write_text("altitude = 1.0\n")
     out = tmp_path / "run"
@@ -167,7 +167,9 @@ def test_fly_stops_on_a_low_reading_lands_and_exits_3(tmp_path, capsys):
     assert cut and int(rows[-1]["step"]) == summary["steps_flown"] + 1
     ranges = [float(r["range_m"]) for r in cut if r["valid"] == "1"]
     assert 0.05 < ranges[-1] < 0.3  # above the sensor's 0.05 m minimum, where it says nothing
-    assert not any(0.05 < r < 0.3 for r in ranges[:-1])
+    low = [0.05 < r < 0.3 for r in ranges if r > 0.05]
+    assert low[-2:] == [True, True]  # the second of the first two in a row stopped it
+    assert not any(a and b for a, b in zip(low[:-2], low[1:-1], strict=True))
     assert f"{float(ranges[-1]):.2f}" in err[0]
 
 

@@ -239,9 +239,9 @@ def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys)
     hold_p = after[-1, 1:4]  # the last setpoint before the landing: the hold point
     at_hold = np.abs(after[:, 1:4] - hold_p).max(axis=1) <= HOLD_TOL_M
     first = int(np.argmax(at_hold))
-    # Held at once: the link reacts to the first low reading it sees (25 Hz vehicle time,
-    # i.e. every 8 ms wall) at its next 20 ms wait, and the worker's next 30 Hz setpoint is
-    # the hold; measured ~25 ms, LATE_S for a loaded machine.
+    # Held at once: the link reacts to the second low reading in a row (FailsafeConfig
+    # .low_readings; 25 Hz vehicle time, i.e. 8 ms wall after the first) at its next 20 ms
+    # wait, and the worker's next 30 Hz setpoint is the hold; LATE_S for a loaded machine.
     assert after[first, 0] - t_fault < LATE_S
     assert np.all(at_hold[first:])  # ...and from then on one point until NAV_LAND
     # The mission's hold() lasts hold_time (1 vehicle s = 0.2 s wall at 5x) before the CLI

@@ -286,6 +286,15 @@ def _clearance(terrain: Terrain, positions: np.ndarray) -> float:
     return float(np.min(p[:, 2] - terrain.height(p[:, :2])))
 
 
+def _first_low_run(ranges: np.ndarray, floor: float, count: int) -> int | None:
+    """Brute force: the index of the reading that ends the first `count` in a row under
+    `floor` (None if none does)."""
+    for i in range(count - 1, len(ranges)):
+        if np.all(ranges[i - count + 1:i + 1] < floor):
+            return i
+    return None
+
+
 def _up_the_ramp(ramp: Terrain, min_height: float, seed: int = 0):
     """Fly three straight 1 m actions up the ramp at 1 m altitude (stopping at a failsafe),
     then hold 2 s. (link, [RangeSamples flown], LowAltitude or None, lowest true clearance
@@ -321,10 +330,10 @@ def test_a_reading_under_the_minimum_height_stops_the_flight_at_once(ramp):
                         str(stop))
     assert stop.status == "low_altitude"
     cut = stop.samples
-    # It fired at the first valid reading under 0.3 m, and that one ended the action.
-    r = cut.range_m[cut.valid]
-    assert r[-1] < 0.3 and np.all(r[:-1] >= 0.3)
-    assert all(np.all(s.range_m[s.valid] >= 0.3) for s in flown[:-1])
+    # It fired on the second of the first two valid readings in a row under 0.3 m
+    # (FailsafeConfig.low_readings), and that one ended the action.
+    r = np.concatenate([s.range_m[s.valid] for s in flown])
+    assert _first_low_run(r, 0.3, 2) == len(r) - 1
     # Every reading up to the stop is returned, bit for bit the unchecked flight's.
     step = len(flown) - 1
     assert len(cut.z) < len(free[step].z)
@@ -359,27 +368,39 @@ def test_the_minimum_height_failsafe_fires_once_a_flight(ramp):
 
 
 def test_the_failsafe_reads_the_sensor_as_the_vehicle_does_not_the_truth():
-    # Over flat ground 1 m below, spikes of 0.5-2 m (twin.faults): the first downward
-    # spike under 0.3 m stops the flight though the true range is ~1 m; without the check
-    # the same flight goes on through them.
+    # Over flat ground 1 m below, spikes of 0.5-2 m (twin.faults): two downward spikes in
+    # a row under 0.3 m stop the flight though the true range is ~1 m, a lone one is flown
+    # through; without the check the same flight goes on through them all.
     flat = Terrain(np.zeros((11, 11)), (-5.0, 5.0), (-5.0, 5.0), "flat")
-    outcomes = []
+    flights = []
     for min_height in (0.3, 0.0):
         link = make_twin_link(flat, 1.0, np.random.default_rng(1), min_clearance=0.1,
                               faults=[parse_fault("range-spikes:start=0,duration=100,"
                                                   "strength=1")],
                               failsafe=FailsafeConfig(min_height_agl=min_height))
         link.start(Pose(-2.0, 0.0, 0.0), 1.0)
-        try:
-            outcomes.append(link.fly(ActionSet().actions(link.pose())[2]))
-        except LowAltitude as exc:
-            outcomes.append(exc)
-    stop, free = outcomes
-    assert isinstance(stop, LowAltitude) and isinstance(free, RangeSamples)
-    cut = stop.samples
-    assert 0.05 < cut.range_m[-1] < 0.3
+        flown, stop = [], None
+        for _ in range(4):  # four straight metres
+            try:
+                flown.append(link.fly(ActionSet().actions(link.pose())[2]))
+            except LowAltitude as exc:
+                stop = exc
+                flown.append(exc.samples)
+                break
+        flights.append((flown, stop))
+    (cut, stop), (free, free_stop) = flights
+    assert isinstance(stop, LowAltitude) and free_stop is None
+    last = cut[-1]
+    assert 0.05 < last.range_m[-1] < 0.3
+    ranges = np.concatenate([s.range_m for s in cut])
+    usable = ranges[np.concatenate([s.valid for s in cut]) & (ranges > 0.05)]
+    assert _first_low_run(usable, 0.3, 2) == len(usable) - 1
+    # A lone spike under 0.3 m came first and was flown through (this seed has one: else
+    # the test would not show it).
+    assert _first_low_run(usable, 0.3, 1) < len(usable) - 2
     # The truth under the sensor: ~0.99 m (1 m less the sensor's 7 mm offset below the
     # centre, the vehicle's few-cm altitude error).
-    assert cut.info.truth.position[-1, 2] > 0.9
-    assert len(cut.z) < len(free.z)
-    np.testing.assert_array_equal(cut.range_m, free.range_m[:len(cut.z)])
+    assert last.info.truth.position[-1, 2] > 0.9
+    free_ranges = np.concatenate([s.range_m for s in free])
+    assert len(ranges) < len(free_ranges)
+    np.testing.assert_array_equal(ranges, free_ranges[:len(ranges)])

@@ -16,7 +16,7 @@ and the twin's MAVLink vehicle (twin.sitl, which flies a PX4-like commander's re
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
 
 import mujoco
@@ -181,9 +181,9 @@ class ReferenceFlight:
     the exact distance along the axis ray (n,) m, NaN on a miss; tracking_sq_error, the
     squared distance of the true position from the reference at each tick, m^2 (K,);
     estimate_error_end, |estimate - truth| at the end, m. duration: sim s flown. trace: the
-    pose trace (None when trace_rate is 0). stopped: a reading under fly_reference's
-    stop_below ended the flight early (the last reading is that one; the rows of the ticks
-    and readings not flown are absent).
+    pose trace (None when trace_rate is 0). stopped: fly_reference's `stop_at` ended the
+    flight early on a reading (the last reading is that one; the rows of the ticks and
+    readings not flown are absent).
     """
 
     t: np.ndarray
@@ -371,15 +371,17 @@ class Quadrotor:
                                   self.range_rng)
 
     def fly_reference(self, ref: Reference, sample_ticks: np.ndarray,
-                      sample_offsets: np.ndarray, stop_below: float = 0.0) -> ReferenceFlight:
+                      sample_offsets: np.ndarray,
+                      stop_at: Callable[[float, float, bool], bool] | None = None,
+                      ) -> ReferenceFlight:
         """Fly every row of `ref`, one per control tick; fire the sensor at control tick
         sample_ticks[i] plus sample_offsets[i] physics steps, for each reading i.
 
         Each reading is modelled as it is taken (noise, limits, dropouts, then the range
-        faults), as the autopilot would see it; the first valid one above the sensor's
-        minimum and under `stop_below` m (0: never) stops the flight at the end of its
-        control tick (`stopped`), the rest of `ref` not flown: the caller's minimum-height
-        failsafe (flight.links.twin)."""
+        faults), as the autopilot would see it, and given to `stop_at(sim time s, range m,
+        usable)` (usable: valid and above the sensor's minimum); the first on which it
+        returns True stops the flight at the end of its control tick (`stopped`), the rest
+        of `ref` not flown: the caller's minimum-height failsafe (flight.links.twin)."""
         sim, est = self.sim, self.estimator
         data = sim.data
         c = self.config
@@ -436,7 +438,8 @@ class Quadrotor:
                 rng_m[i], valid[i] = reading.range_m[0], reading.valid[0]
                 # A reading at the sensor's minimum (a spike clipped to it) is how a sensor
                 # says "nothing": the MAVLink link's checks refuse it (failsafe.range_ok).
-                if valid[i] and c.rangefinder.min_range < rng_m[i] < stop_below:
+                usable = bool(valid[i] and rng_m[i] > c.rangefinder.min_range)
+                if stop_at is not None and stop_at(t_s[i], float(rng_m[i]), usable):
                     stopped, n_read = True, i + 1
                     break
             sim.step(ctrl, self.nstep - done)

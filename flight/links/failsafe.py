@@ -64,7 +64,9 @@ class FailsafeConfig:
     fence_margin: the geofence is the mapped area grown by this, m (>= 0).
     fence_ceiling: highest allowed setpoint, world z m (> 0).
     fence_floor: lowest allowed setpoint, world z m.
-    min_height_agl: minimum rangefinder height above ground in flight, m (>= 0).
+    min_height_agl: minimum rangefinder height above ground in flight, m (>= 0; 0: off).
+    low_readings: the minimum-height failsafe fires on this many usable readings in a row
+        under min_height_agl (>= 1; `LowHeightWatch`).
     link_loss_s: no heartbeat or pose for this long = link lost: hold, s (> 0). It must
         exceed the vehicle's heartbeat period (1 s for PX4 and the sitl) by more than the
         scheduling jitter: at 1.0 s every heartbeat that came a few ms late was a link loss.
@@ -77,6 +79,7 @@ class FailsafeConfig:
     fence_ceiling: float = 20.0
     fence_floor: float = -1.0
     min_height_agl: float = 0.3
+    low_readings: int = 2
     link_loss_s: float = 1.5
     link_loss_land_s: float = 2.0
     stuck_count: int = 8
@@ -93,6 +96,38 @@ class FailsafeConfig:
             raise ValueError("failsafe fence_floor must be below fence_ceiling")
         if int(self.stuck_count) != self.stuck_count or self.stuck_count < 2:
             raise ValueError(f"stuck_count must be an integer >= 2, got {self.stuck_count}")
+        if int(self.low_readings) != self.low_readings or self.low_readings < 1:
+            raise ValueError(f"low_readings must be an integer >= 1, got {self.low_readings}")
+
+
+@dataclass
+class LowHeightWatch:
+    """The minimum-height failsafe's trigger, one per flight, for every link: it fires on
+    `config.low_readings` usable readings in a row under `config.min_height_agl` (unusable
+    ones, dropouts and readings at the sensor's limits, neither count nor break the run),
+    and once only: the hold and landing after it must not be cut short by the same low
+    readings. Two in a row by default: on one, a lone spike (dust, a rotor's wash, the
+    twin's range-spikes fault) stopped 4 of the fault campaign's 6 spike runs 1.8-2.3 m up,
+    while a true descent is caught one reading (50 ms at 20 Hz) later.
+
+    last_t: the time of the last reading fed; a reading stamped at or before it is one
+    already seen (the MAVLink link feeds its buffer again at every check)."""
+
+    config: FailsafeConfig
+    run: int = 0
+    last_t: float = -math.inf
+    fired: bool = False
+
+    def feed(self, t: float, height: float, usable: bool) -> bool:
+        """One reading (time s, range m, usable): whether the failsafe fires on it."""
+        if self.fired or t <= self.last_t:
+            return False
+        self.last_t = t
+        if not usable:
+            return False
+        self.run = self.run + 1 if height < self.config.min_height_agl else 0
+        self.fired = self.run >= self.config.low_readings
+        return self.fired
 
 
 @dataclass(frozen=True)

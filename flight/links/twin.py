@@ -11,11 +11,12 @@ into `FlightInfo.truth` and `true_state()`, for diagnostics, metrics and tests.
 
 The minimum-height failsafe, as the MAVLink link's (flight.links.mavlink.link
 `_check_height`): each reading is checked as it is taken, as the vehicle reads it (the
-sensor model and the injected range faults, never the truth); the first valid one under
-`FailsafeConfig.min_height_agl` ends the action at that control tick, the vehicle holds at
-its estimated position (no climb: the reading may be the fault) and `LowAltitude` carries
-the readings taken up to it (`FailsafeError.samples`), so the mission logs them. Once per
-flight: the hold and landing after it are not cut short by the same low readings.
+sensor model and the injected range faults, never the truth), by the same trigger
+(flight.links.failsafe.LowHeightWatch: `low_readings` usable readings in a row under
+`FailsafeConfig.min_height_agl`, once a flight); the reading that fires it ends the action
+at that control tick, the vehicle holds at its estimated position (no climb: the reading
+may be the fault) and `LowAltitude` carries the readings taken up to it
+(`FailsafeError.samples`), so the mission logs them.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from flight.limits import MAX_ACTION_S
-from flight.links.failsafe import FailsafeConfig, LowAltitude
+from flight.links.failsafe import FailsafeConfig, LowAltitude, LowHeightWatch
 from flight.links.protocol import FlightInfo, LinkError, PoseTrace, RangeSamples, TwinTruth
 from flight.links.protocol import ground_points as ground_points_of
 from planner.actions import Action, Pose
@@ -70,7 +71,7 @@ class TwinLink:
         self._hold_target: np.ndarray | None = None
         self._hold_yaw = 0.0
         self._next_reading = self.reading_period  # flight s from the next action's start
-        self._low_fired = False  # the minimum-height failsafe fired in this flight
+        self._low = LowHeightWatch(self.failsafe)  # the minimum-height failsafe's trigger
         self.started = False
         self.landed = False
 
@@ -99,7 +100,7 @@ class TwinLink:
         target = np.array([pose.x, pose.y, self.altitude])
         self.quadrotor.place(target, pose.heading)
         self.started, self.landed = True, False
-        self._low_fired = False
+        self._low = LowHeightWatch(self.failsafe)  # a new flight: armed again
         self._ref_speed = 0.0
         self._next_reading = self.reading_period
         self._hold_target, self._hold_yaw = target, pose.heading
@@ -145,9 +146,8 @@ class TwinLink:
         phys = np.round(t_samples / self.sim.dt).astype(int)
         ticks, offsets = phys // self.nstep, phys % self.nstep
         ref = ref_gen.sample(np.arange(n_ticks) * self.dt)
-        floor = 0.0 if self._low_fired else self.failsafe.min_height_agl
         with q.timed():
-            flown = q.fly_reference(ref, ticks, offsets, stop_below=floor)
+            flown = q.fly_reference(ref, ticks, offsets, stop_at=self._low.feed)
         self._ref_speed = speed
         self._hold_target = None
         samples = self._samples(flown, speed)
@@ -162,7 +162,6 @@ class TwinLink:
     def _stop_low(self, height: float, samples: RangeSamples) -> None:
         """The minimum-height failsafe: hold at the estimated position from now on (its
         height too: no climb) and raise LowAltitude with the readings taken so far."""
-        self._low_fired = True
         self._hold_target = self.quadrotor.estimator.position.copy()
         self._hold_yaw = quat_yaw(self.quadrotor.attitude_estimate)
         self._ref_speed = 0.0

@@ -40,6 +40,8 @@ from flight.links.failsafe import (
     GeofenceBreach,
     LinkLost,
     LowAltitude,
+    LowHeightWatch,
+    range_ok,
 )
 from flight.links.mavlink.clock import VehicleClock
 from flight.links.mavlink.connection import parse_link_spec
@@ -129,7 +131,7 @@ class MavlinkLink:
         self.stats: dict = {}
         self.altitude = 0.0
         self._t_mission: float | None = None  # vehicle s at the end of start()
-        self._low_fired = False  # the minimum-height failsafe fired (_check_height)
+        self._low = LowHeightWatch(self.config.failsafe)  # the minimum-height failsafe
         self._low_at = 0.0  # vehicle s of the reading it fired on
         self._stream_id = 0
         self._started_ack: dict[int, float] = {}
@@ -290,20 +292,19 @@ class MavlinkLink:
             self._check_height()
 
     def _check_height(self) -> None:
-        """LowAltitude when the latest reading is valid and under failsafe.min_height_agl;
+        """LowAltitude when the readings since the mission started fire the minimum-height
+        failsafe (LowHeightWatch: usable readings in a row under failsafe.min_height_agl);
         once only: the mission stops on it, and the hold() that follows must not be cut
         short by the same low readings (it was, to one setpoint, before the CLI lands)."""
-        ranges = self.telemetry.ranges
-        if not ranges or self._low_fired:
+        if self._t_mission is None or self._low.fired:
             return
-        t, cur, lo, hi, q = ranges[-1]
-        h = cur / 100.0
-        if (self._t_mission is not None and t > self._t_mission and lo < cur < hi and q != 1
-                and h < self.config.failsafe.min_height_agl):
-            self._low_fired, self._low_at = True, t
-            self.send_stream(HoldHere(self.telemetry.positions[-1][1]))
-            raise LowAltitude(f"rangefinder read {h:.2f} m, under the minimum "
-                              f"{self.config.failsafe.min_height_agl:g} m above ground")
+        for t, cur, lo, hi, q in self.telemetry.ranges:  # the watch skips those seen
+            if t > self._t_mission and self._low.feed(t, cur / 100.0,
+                                                      range_ok(cur, lo, hi, q)):
+                self._low_at = t
+                self.send_stream(HoldHere(self.telemetry.positions[-1][1]))
+                raise LowAltitude(f"rangefinder read {cur / 100.0:.2f} m, under the minimum "
+                                  f"{self.config.failsafe.min_height_agl:g} m above ground")
 
     def _mark_span(self) -> None:
         """Extend the span the real-time factor is measured over to now (wall, vehicle s)."""
