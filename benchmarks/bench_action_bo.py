@@ -267,8 +267,32 @@ def seeded_with_five() -> None:
               f"{r[-1]:.2f}x")
 
 
-def widening_coefficient() -> None:
+def _equal_time_rows(runs: list, config_of, label) -> None:
+    """Sections 7 and 8: for each belief size, bopomdp at 300 iterations on the five, then
+    bopomdp-continuous at depth 4 over +-90 seeded with the five with config_of(run) for
+    each run; prints each one's median time as a multiple of the five's [mean root
+    children], labelled label(run)."""
     from planner.planners import PlannerConfig, make_planner
+
+    for n in (50, 200, 400):
+        gp, five, poses = mission_belief(n, np.random.default_rng(n))
+        seeded = _spanning_90(five)
+        poses = _poses(five, poses)
+        planners = [make_planner("bopomdp", PlannerConfig(depth=4, iterations=300),
+                                 np.random.default_rng(1), five)]
+        planners += [make_planner("bopomdp-continuous", config_of(run),
+                                  np.random.default_rng(1), seeded) for run in runs]
+        decisions = _decide_all(gp, poses, planners)
+        t = _median_times(decisions)
+        children = np.mean([[len(d.candidates) for d in row] for row in decisions], axis=0)
+        r = t[1:] / t[0]
+        print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; "
+              + "; ".join(f"{label(run)}: {x:.2f}x [{c:.1f}]"
+                          for run, x, c in zip(runs, r, children[1:], strict=True)))
+
+
+def widening_coefficient() -> None:
+    from planner.planners import PlannerConfig
 
     counts = {1.0: (90, 100, 110), 2.0: (70, 80, 90)}
     print("7. depth 4, +-90 seeded with the five, widening k: bopomdp-continuous with "
@@ -276,26 +300,13 @@ def widening_coefficient() -> None:
           + " iterations (and k = 0.5 at 150), median time as a multiple of bopomdp's at "
           "300 on the five [mean root children]")
     runs = [(0.5, 150)] + [(k, it) for k, c in counts.items() for it in c]
-    for n in (50, 200, 400):
-        gp, five, poses = mission_belief(n, np.random.default_rng(n))
-        seeded = _spanning_90(five)
-        poses = _poses(five, poses)
-        planners = [make_planner("bopomdp", PlannerConfig(depth=4, iterations=300),
-                                 np.random.default_rng(1), five)]
-        planners += [make_planner("bopomdp-continuous",
-                                  PlannerConfig(depth=4, iterations=it, widen_k=k),
-                                  np.random.default_rng(1), seeded) for k, it in runs]
-        decisions = _decide_all(gp, poses, planners)
-        t = _median_times(decisions)
-        children = np.mean([[len(d.candidates) for d in row] for row in decisions], axis=0)
-        r = t[1:] / t[0]
-        print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; "
-              + "; ".join(f"k {k:g} at {it}: {x:.2f}x [{c:.1f}]"
-                          for (k, it), x, c in zip(runs, r, children[1:], strict=True)))
+    _equal_time_rows(runs, lambda run: PlannerConfig(depth=4, iterations=run[1],
+                                                     widen_k=run[0]),
+                     lambda run: f"k {run[0]:g} at {run[1]}")
 
 
 def batched_widening() -> None:
-    from planner.planners import PlannerConfig, make_planner
+    from planner.planners import PlannerConfig
 
     counts = (70, 80, 90, 100)
     runs = [(1, 70), (1, 80)] + [(q, it) for q in (3, 5) for it in counts]
@@ -303,23 +314,9 @@ def batched_widening() -> None:
           f"with q = 3 and q = 5 at {' / '.join(map(str, counts))} iterations (and q = 1 at "
           "70 and 80), median time as a multiple of bopomdp's at 300 on the five [mean root "
           "children]")
-    for n in (50, 200, 400):
-        gp, five, poses = mission_belief(n, np.random.default_rng(n))
-        seeded = _spanning_90(five)
-        poses = _poses(five, poses)
-        planners = [make_planner("bopomdp", PlannerConfig(depth=4, iterations=300),
-                                 np.random.default_rng(1), five)]
-        planners += [make_planner("bopomdp-continuous",
-                                  PlannerConfig(depth=4, iterations=it, widen_k=2.0,
-                                                widen_batch=q),
-                                  np.random.default_rng(1), seeded) for q, it in runs]
-        decisions = _decide_all(gp, poses, planners)
-        t = _median_times(decisions)
-        children = np.mean([[len(d.candidates) for d in row] for row in decisions], axis=0)
-        r = t[1:] / t[0]
-        print(f"   n = {n}: bopomdp on the five {t[0] * 1e3:.0f} ms; "
-              + "; ".join(f"q {q} at {it}: {x:.2f}x [{c:.1f}]"
-                          for (q, it), x, c in zip(runs, r, children[1:], strict=True)))
+    _equal_time_rows(runs, lambda run: PlannerConfig(depth=4, iterations=run[1], widen_k=2.0,
+                                                     widen_batch=run[0]),
+                     lambda run: f"q {run[0]} at {run[1]}")
     _widening_share()
 
 

@@ -211,21 +211,25 @@ def test_a_cornered_node_still_widens_inside_its_narrow_offer():
     assert all(ACTIONS.offers(c.action) for c in result.children)
 
 
+def steps_to_the_corner(planner, gp) -> list:
+    """Four decisions from (3, 3.5), towards the corner (the turn-back rule too): each one's
+    values, candidate turns and chosen action's points, to compare runs bit for bit."""
+    pose, out = Pose(3.0, 3.5, 0.5), []
+    for _ in range(4):
+        d = planner.decide(gp, pose)
+        out.append((d.values, [a.turn for a in d.candidates], d.action.points.tobytes()))
+        pose = d.action.end
+    return out
+
+
 @pytest.mark.parametrize("actions", [ACTIONS, SEEDED], ids=["60 degrees", "90 seeded"])
 @pytest.mark.parametrize("name", ["bopomdp-continuous", "sbo-continuous", "myopic-continuous"])
 @pytest.mark.parametrize("fantasy", ["mean", "sample"])
 def test_continuous_planners_repeat_bit_for_bit(name, fantasy, actions):
     gp = belief()
     cfg = PlannerConfig(iterations=150, fantasy=fantasy)
-    runs = []
-    for _ in range(2):
-        planner = make_planner(name, cfg, np.random.default_rng(3), actions)
-        pose, out = Pose(3.0, 3.5, 0.5), []
-        for _ in range(4):  # four steps, towards the corner: the turn-back rule too
-            d = planner.decide(gp, pose)
-            out.append((d.values, [a.turn for a in d.candidates], d.action.points.tobytes()))
-            pose = d.action.end
-        runs.append(out)
+    runs = [steps_to_the_corner(make_planner(name, cfg, np.random.default_rng(3), actions),
+                                gp) for _ in range(2)]
     assert runs[0] == runs[1]
 
 

@@ -14,6 +14,7 @@ from test_bo_mcts import (
     _reachable_near_wall,
     _walk,
     belief,
+    steps_to_the_corner,
 )
 
 from planner.actions import CONTINUOUS, Pose
@@ -162,12 +163,7 @@ def test_batched_planners_repeat_bit_for_bit_and_differ_from_unbatched(name, fan
     for q in (1, 3, 3):
         cfg = PlannerConfig(iterations=150, fantasy=fantasy, widen_k=2.0, widen_batch=q)
         planner = make_planner(name, cfg, np.random.default_rng(3), SEEDED)
-        pose, out = Pose(3.0, 3.5, 0.5), []
-        for _ in range(4):  # four steps, towards the corner: the turn-back rule too
-            d = planner.decide(gp, pose)
-            out.append((d.values, [a.turn for a in d.candidates], d.action.points.tobytes()))
-            pose = d.action.end
-        runs.setdefault(q, []).append(out)
+        runs.setdefault(q, []).append(steps_to_the_corner(planner, gp))
     assert runs[3][0] == runs[3][1]
     assert runs[1][0] != runs[3][0]  # the batch is a different tree
 
