@@ -3,6 +3,9 @@ refused in one line naming the holder's pid; the lock dies with its process."""
 
 from __future__ import annotations
 
+import fcntl
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from flight.cli import main
+from flight.output import run_folder
 from flight.output.run_folder import LOCK_FILE
 
 HOLDER = """
@@ -159,3 +163,75 @@ def test_two_processes_writing_one_file_atomically_both_succeed_whole(tmp_path):
     text = target.read_text()
     assert text in ("A" * 200_000, "B" * 200_000)
     assert [p.name for p in tmp_path.iterdir()] == ["shared.md"]  # no temporary left
+
+
+def _lock_is_free(lock_path: Path) -> bool:
+    """Whether another open of `lock_path` could take its lock now (flock locks belong to
+    an open file, so a second open in this process contends as another process would)."""
+    fd = os.open(lock_path, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+    finally:
+        os.close(fd)
+
+
+@pytest.mark.parametrize("created", [True, False], ids=["made here", "already there"])
+def test_a_discarded_folder_is_emptied_before_its_lock_is_released(tmp_path, monkeypatch,
+                                                                    created):
+    # A second command let in between the release and the removal would have its files
+    # removed with ours: at every removal the lock must still be held.
+    path = tmp_path / "run"
+    if not created:
+        path.mkdir()
+    folder = run_folder.open_folder(path, "x")
+    folder.note("a.csv")
+    (path / "a.csv").write_text("ours")
+    seen = []
+    real_rmtree, real_unlink = shutil.rmtree, Path.unlink
+
+    def rmtree(p, *args, **kwargs):
+        seen.append(_lock_is_free(Path(p) / LOCK_FILE))
+        return real_rmtree(p, *args, **kwargs)
+
+    def unlink(self, *args, **kwargs):
+        if self.parent == path and (path / LOCK_FILE).exists():
+            seen.append(_lock_is_free(path / LOCK_FILE))
+        return real_unlink(self, *args, **kwargs)
+
+    monkeypatch.setattr(run_folder.shutil, "rmtree", rmtree)
+    monkeypatch.setattr(Path, "unlink", unlink)
+    folder.discard()
+    assert seen and not any(seen)  # never free while ours was being removed
+    assert not path.exists() if created else sorted(p.name for p in path.iterdir()) == []
+    assert not run_folder._HELD  # and released at the end
+
+
+def test_a_lock_taken_on_a_removed_lock_file_is_taken_again_on_the_new_one(tmp_path,
+                                                                           monkeypatch):
+    # The race of three: A discards (removes .lock), B had opened the old .lock and locks
+    # it, C makes a new .lock and locks that: two writers. Here the old file is removed
+    # between this command's open and its lock, as A would; it must end up holding the
+    # file at the path, which therefore nobody else can lock.
+    path = tmp_path / "run"
+    path.mkdir()
+    (path / LOCK_FILE).write_text("")
+    real_flock, calls = fcntl.flock, []
+
+    def flock(fd, op):
+        if not calls:  # the first lock: the file it opened is removed just before
+            os.unlink(path / LOCK_FILE)
+        calls.append(fd)
+        return real_flock(fd, op)
+
+    monkeypatch.setattr(run_folder.fcntl, "flock", flock)
+    folder = run_folder.open_folder(path, "x")
+    monkeypatch.setattr(run_folder.fcntl, "flock", real_flock)
+    try:
+        assert len(calls) == 2  # the removed file's lock was given up, the new one taken
+        assert not _lock_is_free(path / LOCK_FILE)
+    finally:
+        run_folder.release_all()
+    assert folder.path == path and _lock_is_free(path / LOCK_FILE)

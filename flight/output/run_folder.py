@@ -6,7 +6,9 @@ One writer per folder: every command that writes a run folder holds an exclusive
 the command's end (`release_all`, called by the CLI), and the kernel drops it when the
 process dies, so a killed command never leaves the folder locked. A second process gets a
 one-line ConfigError naming the holder's pid. Within one process the lock is re-entrant
-(a Python caller running two commands in turn is one writer)."""
+(a Python caller running two commands in turn is one writer). A lock file may be removed
+(a command discarding the folder it made), so a lock counts only while its file is still
+the one at the path."""
 
 from __future__ import annotations
 
@@ -24,6 +26,19 @@ LOCK_FILE = ".lock"
 _HELD: dict[Path, int] = {}  # folder (resolved) -> the open lock file this process holds
 
 
+LOCK_TRIES = 100  # a lock file removed this often under us is not a discarding command
+
+
+def _is_at(fd: int, path: Path) -> bool:
+    """Whether the open file `fd` is still the file at `path`."""
+    try:
+        at = os.stat(path)
+    except FileNotFoundError:
+        return False
+    mine = os.fstat(fd)
+    return (at.st_dev, at.st_ino) == (mine.st_dev, mine.st_ino)
+
+
 def lock_folder(path: Path) -> bool:
     """Take the folder's writer lock (re-entrant in this process); True if this call made
     the lock file. ConfigError naming the holder's pid if another process holds it."""
@@ -32,17 +47,27 @@ def lock_folder(path: Path) -> bool:
         return False
     lock_path = path / LOCK_FILE
     made = not lock_path.exists()
-    try:
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as exc:
-        raise OSError(f"cannot write to output folder {path}: {exc.strerror or exc}") from None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+    for _ in range(LOCK_TRIES):
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise OSError(f"cannot write to output folder {path}: {exc.strerror or exc}") \
+                from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise ConfigError(f"{path} is in use by another bopomdp command (pid {holder}): "
+                              f"wait for it to end, or choose another --out") from None
+        if _is_at(fd, lock_path):
+            break
+        # The file was removed (a discarding holder) between our open and our lock: the
+        # lock is on a file no other command will open. Take the one at the path.
         os.close(fd)
-        raise ConfigError(f"{path} is in use by another bopomdp command (pid {holder}): "
-                          f"wait for it to end, or choose another --out") from None
+    else:
+        raise ConfigError(f"{path}'s lock file keeps being removed: is another program "
+                          f"deleting it?")
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     _HELD[key] = fd
@@ -69,7 +94,11 @@ def refuse_other_runs(folder: RunFolder, command: str) -> None:
 
 def release_folder(path: Path) -> None:
     """Drop this process's lock on `path`, if it holds one."""
-    fd = _HELD.pop(path.resolve(), None)
+    _release(path.resolve())
+
+
+def _release(key: Path) -> None:
+    fd = _HELD.pop(key, None)
     if fd is not None:
         os.close(fd)
 
@@ -98,16 +127,22 @@ class RunFolder:
         self.written.update(names)
 
     def discard(self) -> None:
-        """Undo the folder: remove it if this command made it, else the files it noted."""
-        release_folder(self.path)
-        if self.created:
-            shutil.rmtree(self.path, ignore_errors=True)
-            return
-        for name in self.written:
-            for target in self.path.glob(name):
-                target.unlink(missing_ok=True)
-        if self.made_lock:
-            (self.path / LOCK_FILE).unlink(missing_ok=True)
+        """Undo the folder: remove it if this command made it, else the files it noted;
+        then release the lock. In that order: a command let in between would have its
+        files removed with ours (and one that opened the lock file before it was removed
+        finds it gone once it holds it, and takes a new one: lock_folder)."""
+        key = self.path.resolve()  # while it exists
+        try:
+            if self.created:
+                shutil.rmtree(self.path, ignore_errors=True)
+                return
+            for name in self.written:
+                for target in self.path.glob(name):
+                    target.unlink(missing_ok=True)
+            if self.made_lock:
+                (self.path / LOCK_FILE).unlink(missing_ok=True)
+        finally:
+            _release(key)
 
 
 def check_writable(path: Path) -> None:
