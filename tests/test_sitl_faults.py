@@ -215,15 +215,20 @@ def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys)
     assert summary["status"] == "low_altitude" and 0 < summary["steps_flown"] < 40
     assert "under the minimum" in summary["stop_reason"]
     # The action it cut short is logged up to the low reading that stopped it (the step's
-    # rows, without a steps.csv row): flown heights, then the low ones (the link checks the
-    # latest reading at each 20 ms wait, so one or two more may have come in since the first).
+    # rows, without a steps.csv row): flown heights, then the low ones. When the two low
+    # readings in a row came between two actions (the next being planned; the link reads
+    # them at the next action's first check) that action read nothing before the stop and
+    # has no rows; every logged reading is then a flown height.
     with (tmp_path / "run" / "observations.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     cut = [r for r in rows if int(r["step"]) == summary["steps_flown"] + 1]
-    assert cut and rows[-1] is cut[-1]
-    ranges = [float(r["range_m"]) for r in cut if r["valid"] == "1"]
-    low = ranges.index(LOW_RANGE_M)
-    assert min(ranges[:low], default=np.inf) > 1.0 and set(ranges[low:]) == {LOW_RANGE_M}
+    ranges = [float(r["range_m"]) for r in rows if r["valid"] == "1"]
+    low = ranges.index(LOW_RANGE_M) if LOW_RANGE_M in ranges else len(ranges)
+    assert min(ranges[:low]) > 1.0 and set(ranges[low:]) <= {LOW_RANGE_M}
+    if cut:  # it ends the log, on the reading that fired the failsafe
+        assert rows[-1] is cut[-1] and float(cut[-1]["range_m"]) == LOW_RANGE_M
+    else:  # at most the first of the two was logged, at the end of the last action flown
+        assert len(ranges) - low <= 1
     s = json.loads(stats_path.read_text())
     t_fault = s["range_fault_wall"]  # the first low reading left the vehicle
     assert t_fault is not None

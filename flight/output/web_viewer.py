@@ -44,6 +44,7 @@ DRAW_TIMEOUT_S = 300.0  # for the viewer to draw: 30-60 s here, more on a loaded
 POLL_S = 2.0  # between two pictures while waiting
 SETTLED = 2  # identical pictures in a row that mean the viewer is done drawing
 CANVAS_ID = "the_canvas_id"  # the element rerun's page draws the viewer in
+GROUP_GONE_S = 10.0  # for a SIGKILLed process group to be gone (milliseconds; a guard)
 
 
 class ViewerError(OSError):
@@ -85,6 +86,24 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, signal.SIGKILL)
+    # A SIGKILLed process is not gone when kill() returns (a loaded machine left one of
+    # Chromium's helpers running past the return): wait until the group is, so a caller
+    # finds nothing of the browser left. SIGKILL cannot be refused; the bound is a guard.
+    deadline = time.monotonic() + GROUP_GONE_S
+    while _group_alive(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether a live (not zombie) process of process group `pgid` remains (/proc)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):  # it ended while we looked
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
 
 
 def _rerun_binary() -> Path | None:
