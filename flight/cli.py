@@ -158,6 +158,10 @@ def _mission_flags(p: argparse.ArgumentParser, defaults: dict) -> None:
                         f"(default {M.widen_batch})")
     p.add_argument("--refit-every", type=int, default=None, metavar="N",
                    help=f"refit a learned belief every N steps (default {M.refit_every})")
+    p.add_argument("--first-fit-span", type=float, default=None, metavar="M",
+                   help=f"a learned belief's first fit waits until the readings span M "
+                        f"metres (largest pairwise distance; default {M.first_fit_span:g}: "
+                        f"no wait)")
     p.add_argument("--config", default=None, metavar="TOML",
                    help="a mission TOML file of MissionConfig keys (flags override it; "
                         "examples/props.toml)")

@@ -240,6 +240,28 @@ def fit_hyperparameters(gp: GaussianProcess, priors: HyperPriors, mean: str = "g
                      len(idx), iterations, refactored)
 
 
+def spans_at_least(X: np.ndarray, span: float) -> bool:
+    """Whether the points X (n, 2) have two at least `span` apart: their largest pairwise
+    distance (the extent a length scale is compared with, the same whichever way the
+    track runs; a bounding box's side would see a diagonal line as 1/sqrt 2 as long).
+    The box brackets it (its larger side <= the distance <= its diagonal), so the O(n^2)
+    search, in blocks of about a million pairs, runs only between the two."""
+    X = np.asarray(X, float)
+    if len(X) < 2:
+        return span <= 0
+    sides = X.max(axis=0) - X.min(axis=0)
+    if sides.max() >= span:
+        return True
+    if math.hypot(*sides) < span:
+        return False
+    block = max(1, 2**20 // len(X))
+    for i in range(0, len(X), block):
+        d2 = ((X[i:i + block, None, :] - X[None, :, :]) ** 2).sum(axis=-1)
+        if d2.max() >= span * span:
+            return True
+    return False
+
+
 @dataclass(frozen=True)
 class LearningConfig:
     """When and how the mission refits its belief.
@@ -248,6 +270,10 @@ class LearningConfig:
     refit_every: refit the kernel every this many steps (> 0); the mean (gls, median,
         trend) is re-estimated after every step, at O(n) cost.
     min_points: the first fit waits for this many readings (>= 2).
+    first_fit_span: the first fit also waits until the readings span this many metres
+        (`readings_span`, their largest pairwise distance; >= 0, 0: no wait, the
+        default). Until then the configured kernel and the mean model's level apply: a fit
+        on readings along a metre of track can learn a length scale well beyond them.
     max_points: a fit uses at most this many readings (`fit_subset`), so its cost does not
         grow with the flight.
     restarts: random restarts of the first fit (later fits warm-start from the last).
@@ -259,8 +285,14 @@ class LearningConfig:
     min_points: int = 16
     max_points: int = 400
     restarts: int = 2
+    first_fit_span: float = 0.0
 
     def __post_init__(self) -> None:
+        span = self.first_fit_span
+        if (isinstance(span, bool) or not isinstance(span, (int, float))
+                or not math.isfinite(span) or span < 0):
+            raise ValueError(f"first_fit_span must be a finite number of metres >= 0, "
+                             f"got {span!r}")
         if self.mean not in MEAN_MODELS:
             raise ValueError(f"unknown mean model {self.mean!r}: use one of "
                              f"{', '.join(MEAN_MODELS)}")
@@ -296,8 +328,9 @@ class HyperLearner:
         c = self.config
         t0 = time.perf_counter()
         fit = None
-        due = (self.fits == 0 and gp.n >= c.min_points) or (self.fits > 0
-                                                            and step % c.refit_every == 0)
+        due = ((self.fits == 0 and gp.n >= c.min_points
+                and (c.first_fit_span == 0 or spans_at_least(gp.X, c.first_fit_span)))
+               or (self.fits > 0 and step % c.refit_every == 0))
         if due:
             fit = fit_hyperparameters(gp, c.priors, c.mean, c.max_points,
                                       c.restarts if self.fits == 0 else 0, self.rng, self.c0)

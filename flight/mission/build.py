@@ -57,7 +57,8 @@ def make_learner(config: MissionConfig, rng: np.random.Generator) -> HyperLearne
     if config.hyper == "fixed":
         return None
     return HyperLearner(LearningConfig(hyper_priors(config), config.mean_model,
-                                       refit_every=int(config.refit_every)), rng,
+                                       refit_every=int(config.refit_every),
+                                       first_fit_span=float(config.first_fit_span)), rng,
                         c0=config.prior_mean)
 
 

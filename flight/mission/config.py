@@ -80,8 +80,8 @@ BELIEFS = ("exact", "local", "sparse")
 
 MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 # The MissionConfig keys `fly` and `experiment` both take as flags of the same name.
-LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "terrain_scale", "reward_units",
-                  "belief", "samples_per_action", "reward_points", "range_rate_hz",
+LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "first_fit_span", "terrain_scale",
+                  "reward_units", "belief", "samples_per_action", "reward_points", "range_rate_hz",
                   "max_turn_deg", "discrete_turn_deg", "widen_k", "widen_batch")
 MAX_TURN = Rule(f"a number of degrees in (0, {MAX_TURN_DEG:g}]",
                 lambda v: is_number(v) and 0 < v <= MAX_TURN_DEG, float)
@@ -152,6 +152,9 @@ class MissionConfig:
         variance).
     mean_model: with hyper "learned", the prior mean: planner.hyper.MEAN_MODELS.
     refit_every: with hyper "learned", refit the kernel every this many steps (> 0).
+    first_fit_span: with hyper "learned", the first fit also waits until the readings'
+        largest pairwise distance reaches this many metres (>= 0; 0, the default: it waits
+        only for planner.hyper's min_points readings).
     variance_bounds, lengthscale_bounds, noise_var_bounds: the learned parameters' bounds
         (m^2, m, m^2), each (low, high) around its prior median.
     terrain_scale: every terrain height multiplied by this (> 0): the relief's amplitude.
@@ -191,6 +194,7 @@ class MissionConfig:
     hyper: str = setting("learned", one_of(HYPER_MODES))
     mean_model: str = setting("gls", one_of(MEAN_MODELS))
     refit_every: int = setting(5, integer(1))
+    first_fit_span: float = setting(0.0, number(0, high=MAX_LENGTH_M))
     variance_bounds: tuple[float, float] = setting((0.01, 100.0), VARIANCE_BOUNDS)
     lengthscale_bounds: tuple[float, float] = setting((0.2, 10.0), LENGTHSCALE_BOUNDS)
     noise_var_bounds: tuple[float, float] = setting((1e-6, 1.0), VARIANCE_BOUNDS)
