@@ -3,6 +3,7 @@ scikit-learn and finite differences."""
 
 import numpy as np
 import pytest
+from scipy.spatial.distance import pdist
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF as SkRBF
 from sklearn.gaussian_process.kernels import ConstantKernel, WhiteKernel
@@ -17,6 +18,7 @@ from planner.hyper import (
     fit_hyperparameters,
     fit_subset,
     neg_log_posterior,
+    spans_at_least,
 )
 from planner.kernels import RBF, Matern52
 
@@ -228,3 +230,44 @@ def test_bad_priors_and_schedules_are_refused():
         LearningConfig(priors, mean="mode")
     with pytest.raises(ValueError, match="refit_every"):
         LearningConfig(priors, refit_every=0)
+
+
+def test_the_first_fit_waits_until_the_readings_span_first_fit_span():
+    priors = HyperPriors(LogNormalPrior(1.0, 1.0, (1e-3, 10.0)),
+                         LogNormalPrior(1.0, 0.7, (0.2, 5.0)),
+                         LogNormalPrior(NOISE, 1.0, (1e-5, 1.0)))
+    learner = HyperLearner(LearningConfig(priors, "gls", refit_every=1, min_points=16,
+                                          first_fit_span=3.0), np.random.default_rng(0))
+    gp = GaussianProcess(RBF(1.0, 1.0), noise_var=NOISE)
+    rng = np.random.default_rng(3)
+    # Steps 1-3: 20 readings each along the diagonal x = y within a 2 m segment (2.83 m
+    # of track: the bounding box's side is 2 m and its diagonal 2.83 m < 3).
+    for step in range(1, 4):
+        t = rng.uniform(0.0, 2.0, 20)
+        gp.add(np.column_stack([t, t]), np.sin(t))
+        assert learner.after_step(gp, step).fit is None and learner.fits == 0
+        # Until the first fit the configured kernel stands and the mean follows the data.
+        assert gp.kernel.lengthscale == 1.0
+        assert gp.prior_mean == pytest.approx(gp.gls_mean()[0], abs=1e-12)
+    # Step 4: readings 1 m off the line; the widest pair is now >= 3 m apart.
+    gp.add(np.array([[3.0, 1.0], [2.5, 0.5]]), np.array([0.1, 0.2]))
+    assert learner.after_step(gp, 4).fit is not None and learner.fits == 1
+
+
+def test_spans_at_least_is_the_largest_pairwise_distance():
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 7, 300):
+        X = rng.normal(size=(n, 2)) @ np.array([[2.0, 0.7], [0.0, 0.3]])
+        # Oracle: every pair's distance, by scipy.
+        diameter = float(pdist(X).max()) if n > 1 else 0.0
+        # Just below and above it: 1e-9 relative, far above the rounding of a squared
+        # distance against a rooted one (~1e-16) and far below the spans compared.
+        for span in (0.0, 0.5 * diameter, diameter * (1 - 1e-9), diameter * (1 + 1e-9), 10.0):
+            assert spans_at_least(X, span) == (diameter >= span)
+
+
+def test_bad_first_fit_spans_are_refused():
+    priors = broad_priors(RBF(), NOISE)
+    for bad in (-1.0, float("nan"), float("inf"), True, "3"):
+        with pytest.raises(ValueError, match="first_fit_span must be a finite number"):
+            LearningConfig(priors, first_fit_span=bad)

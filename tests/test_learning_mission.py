@@ -116,3 +116,37 @@ def test_a_generator_can_carry_a_seed_of_its_own():
                               mission_terrain(MissionConfig(terrain="mixed", seed=3)).heights)
     with pytest.raises(MissionError, match="non-negative integer"):
         terrain_spec("mixed:-4", 0)
+
+
+def test_first_fit_span_at_its_default_or_reached_leaves_the_flight_bit_identical(tmp_path):
+    # The default 0 skips the span test; a span the first fit's readings already exceed
+    # (1 mm) runs it and must change nothing either: same readings, same belief states.
+    config = RAISED.override(steps=6, planner="myopic")
+    assert config.first_fit_span == 0.0
+    runs = {}
+    for name, span in (("default", None), ("reached", 1e-3), ("waits", 4.0)):
+        out = tmp_path / name
+        _fly(config if span is None else config.override(first_fit_span=span), out_dir=out)
+        with (out / "steps.csv").open() as fh:
+            states = [json.loads(r["belief_state"]) for r in list(csv.DictReader(fh))[1:]]
+        runs[name] = ((out / "observations.csv").read_bytes(), states)
+    assert runs["reached"] == runs["default"]
+    # Raised to 4 m, the first fit waits: the readings of step 2 (16 of them, min_points)
+    # span less, so the flight differs from its first fit on.
+    assert runs["default"][1][1]["fits"] == 1
+    assert runs["waits"][1][1]["fits"] == 0
+    assert runs["waits"][0] != runs["default"][0]
+
+
+def test_bad_first_fit_spans_are_refused_in_one_line(tmp_path, capsys):
+    from flight.cli import main
+
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ConfigError, match="first_fit_span must be a non-negative"):
+            MissionConfig(first_fit_span=bad)
+        capsys.readouterr()
+        assert main(["fly", "--link", "kinematic", "--first-fit-span", str(bad), "--steps",
+                     "1", "--quiet", "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("bopomdp: error:") and "first_fit_span" in err
+        assert err.count("\n") == 1 and not (tmp_path / "bad").exists()
