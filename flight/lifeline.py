@@ -115,7 +115,9 @@ def sigint_ignored() -> Iterator[None]:
     itself (on the first spawned process), which would end the block early: it is started
     before the block, where its own guard holds a Ctrl-C for the parent's handler. Main
     thread only (a signal mask is per thread; Ctrl-C goes to the main thread's handler);
-    elsewhere the block does nothing."""
+    elsewhere the block does nothing. A Ctrl-C may also arrive through another thread of
+    the parent, which does not block it: Python then runs the handler in the main thread at
+    once, inside the block; sooner, and still not lost."""
     start_resource_tracker()
     if not started_from_main_thread():
         yield

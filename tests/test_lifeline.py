@@ -6,6 +6,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import threading
 
 from flight.lifeline import ignore_ctrl_c, sigint_ignored
 
@@ -36,7 +37,10 @@ def test_a_ctrl_c_during_the_block_reaches_the_parent_at_its_end():
     previous = signal.signal(signal.SIGINT, lambda *_: seen.append("ctrl-c"))
     try:
         with sigint_ignored():
-            os.kill(os.getpid(), signal.SIGINT)
+            # To the main thread, whose mask the block sets: a signal to the process goes to
+            # any thread not blocking it (another thread of the full suite took one, and
+            # Python then ran the handler inside the block, which is prompt, not lost).
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
             seen.append("block went on")
         # The handler has run once the mask is restored (Python runs it at the next
         # bytecode boundary, before this line).
