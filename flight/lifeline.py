@@ -82,15 +82,25 @@ def start_resource_tracker() -> None:
     from multiprocessing import resource_tracker
 
     saved = os.environ.get("PYTHONWARNINGS")
-    os.environ["PYTHONWARNINGS"] = (f"{saved},{TRACKER_WARNINGS}" if saved
-                                    else TRACKER_WARNINGS)
-    try:
+    with environ({"PYTHONWARNINGS": f"{saved},{TRACKER_WARNINGS}" if saved
+                  else TRACKER_WARNINGS}):
         resource_tracker.ensure_running()
+
+
+@contextlib.contextmanager
+def environ(values: dict[str, str]) -> Iterator[None]:
+    """os.environ with `values` set for the block, then as it was: the environment the
+    child processes started inside it inherit."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
     finally:
-        if saved is None:
-            del os.environ["PYTHONWARNINGS"]
-        else:
-            os.environ["PYTHONWARNINGS"] = saved
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def started_from_main_thread() -> bool:

@@ -44,6 +44,7 @@ from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
 from flight.lifeline import (
     die_with_parent,
+    environ,
     ignore_ctrl_c,
     sigint_ignored,
     start_resource_tracker,
@@ -204,7 +205,7 @@ class LocalExecutor:
 
     def __enter__(self) -> LocalExecutor:
         # Spawned workers inherit the environment at start: one BLAS thread each.
-        self._env.enter_context(_environ(THREAD_ENV))
+        self._env.enter_context(environ(THREAD_ENV))
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -349,7 +350,7 @@ class RayExecutor:
             return
         with contextlib.ExitStack() as armed:  # disarmed again if ray.init fails
             reaper = armed.enter_context(Reaper())
-            with _environ(reaper.mark):  # Ray's processes inherit it as they start
+            with environ(reaper.mark):  # Ray's processes inherit it as they start
                 self._ray.init(**kwargs)
             self._reaper = armed.pop_all()  # Ray is up: __exit__ disarms it once Ray is down
 
@@ -465,17 +466,3 @@ def run_tasks(options: RunOptions, tasks: Sequence[Task],
             raise
     return results
 
-
-@contextlib.contextmanager
-def _environ(values: dict[str, str]):
-    """os.environ with `values` set for the block, then as it was."""
-    saved = {key: os.environ.get(key) for key in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value

@@ -129,6 +129,11 @@ class LowHeightWatch:
         self.fired = self.run >= self.config.low_readings
         return self.fired
 
+    def error(self, height: float) -> LowAltitude:
+        """The LowAltitude a link raises when the reading of `height` m fired the watch."""
+        return LowAltitude(f"rangefinder read {height:.2f} m, under the minimum "
+                           f"{self.config.min_height_agl:g} m above ground")
+
 
 @dataclass(frozen=True)
 class Geofence:

@@ -27,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from flight.limits import MAX_ACTION_S
-from flight.links.failsafe import FailsafeConfig, LowAltitude, LowHeightWatch
+from flight.links.failsafe import FailsafeConfig, LowHeightWatch
 from flight.links.protocol import FlightInfo, LinkError, PoseTrace, RangeSamples, TwinTruth
 from flight.links.protocol import ground_points as ground_points_of
 from planner.actions import Action, Pose
@@ -165,8 +165,7 @@ class TwinLink:
         self._hold_target = self.quadrotor.estimator.position.copy()
         self._hold_yaw = quat_yaw(self.quadrotor.attitude_estimate)
         self._ref_speed = 0.0
-        error = LowAltitude(f"rangefinder read {height:.2f} m, under the minimum "
-                            f"{self.failsafe.min_height_agl:g} m above ground")
+        error = self._low.error(height)
         error.samples = samples
         raise error
 

@@ -303,8 +303,7 @@ class MavlinkLink:
                                                       range_ok(cur, lo, hi, q)):
                 self._low_at = t
                 self.send_stream(HoldHere(self.telemetry.positions[-1][1]))
-                raise LowAltitude(f"rangefinder read {cur / 100.0:.2f} m, under the minimum "
-                                  f"{self.config.failsafe.min_height_agl:g} m above ground")
+                raise self._low.error(cur / 100.0)
 
     def _mark_span(self) -> None:
         """Extend the span the real-time factor is measured over to now (wall, vehicle s)."""
