@@ -4,6 +4,7 @@ failing runs are retried, then reported; sweeps expand into cells; bad input is 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -85,6 +86,14 @@ def clean(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def one_trial(tmp_path_factory) -> Path:
+    """SMALL with one trial, finished: flown once for the module; each test edits a copy."""
+    out = tmp_path_factory.mktemp("one_trial") / "run"
+    assert main([*SMALL, "--trials", "1", "--out", str(out)]) == 0
+    return out
+
+
 def test_failing_run_is_retried_then_reported_and_resume_completes_it(tmp_path, monkeypatch,
                                                                       capsys, clean):
     # myopic trial 1 fails every attempt; random trial 0 fails once, then succeeds.
@@ -127,10 +136,9 @@ def test_a_lost_worker_costs_only_a_retry(tmp_path, monkeypatch, capsys, clean):
     assert ("myopic", 2) in {(r["planner"], r["trial"]) for r in retried}
 
 
-def test_resume_refuses_changed_flags_and_foreign_folders(tmp_path, capsys):
+def test_resume_refuses_changed_flags_and_foreign_folders(tmp_path, capsys, one_trial):
     out = tmp_path / "run"
-    assert main([*SMALL, "--trials", "1", "--out", str(out)]) == 0
-    capsys.readouterr()
+    shutil.copytree(one_trial, out)
     cases = {
         "changed trials": (["experiment", "--resume", str(out), "--trials", "2"],
                            "the flags change experiment.trials (1 recorded, 2 now)"),
@@ -170,9 +178,10 @@ def _other_steps(records: list[dict]) -> list[dict]:
     (_foreign_trial, "holds {planner} trial 7, which its config.json does not plan"),
     (_other_steps, "holds {planner} trial 0 with 2 steps, its config.json plans 3"),
 ], ids=["record-without-path", "trial-not-planned", "other-steps"])
-def test_resume_checks_the_results_log_against_config_json(tmp_path, capsys, edit, message):
+def test_resume_checks_the_results_log_against_config_json(tmp_path, capsys, one_trial, edit,
+                                                          message):
     out = tmp_path / "run"
-    assert main([*SMALL, "--trials", "1", "--out", str(out)]) == 0
+    shutil.copytree(one_trial, out)
     log = out / RESULTS_FILE
     records = _records(out)  # in the order the two workers finished them
     log.write_text("".join(json.dumps(r) + "\n" for r in edit(records)))
