@@ -210,3 +210,14 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int,
             os.killpg(proc.pid, signal.SIGKILL)
         proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL  # killed, not finished
+
+
+def concurrently(*calls: Callable[[], object]) -> list:
+    """Run independent calls that each wait on a child process of their own at once, in
+    threads, so that the children share the machine's cores instead of taking turns (a
+    child is one busy core at most). Their results in order; an exception is re-raised."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(calls)) as pool:
+        futures = [pool.submit(call) for call in calls]
+        return [future.result() for future in futures]

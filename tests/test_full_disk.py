@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -21,15 +22,18 @@ import trimesh
 from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.mission.logs import SCREENED_COLUMNS
 from flight.output.recorder import viewer_executable
-from tests.support import free_tcp_port, limited_bopomdp, sitl_process, small_mission
+from tests.support import concurrently, free_tcp_port, limited_bopomdp, sitl_process, small_mission
 
 RESULTS = ("summary.json", "reconstruction.ply", "belief.png")
 
 
-def _fly(tmp_path, out: str, *extra: str, steps: int = 3, file_size: int = 0):
+def _fly(tmp_path, out: str, *extra: str, steps: int = 3, file_size: int = 0,
+         config: str | None = None):
+    """`bopomdp fly` of the small mission in a child; `config`: the mission file already
+    written (flights run at once must not rewrite the file another is reading)."""
     return limited_bopomdp(["fly", "--link", "kinematic", "--steps", str(steps), "--config",
-                            small_mission(tmp_path), "--out", str(tmp_path / out), *extra],
-                           file_size=file_size)
+                            config or small_mission(tmp_path), "--out", str(tmp_path / out),
+                            *extra], file_size=file_size)
 
 
 def _one_line(stderr: str) -> str:
@@ -119,10 +123,13 @@ def _rows(path) -> list[list[str]]:
 
 def test_a_full_observation_log_is_a_failsafe_that_keeps_every_row(tmp_path):
     # The oracle: the same flight with room, whose logs the capped one's must begin with.
-    full = _fly(tmp_path, "full", "--rerun", "off", steps=5)
-    assert full.returncode == 0, full.stderr
     # 1.6 kB: the header and two steps' readings (about 700 B a step), not the third.
-    done = _fly(tmp_path, "capped", "--rerun", "off", steps=5, file_size=1600)
+    config = small_mission(tmp_path)
+    full, done = concurrently(
+        lambda: _fly(tmp_path, "full", "--rerun", "off", steps=5, config=config),
+        lambda: _fly(tmp_path, "capped", "--rerun", "off", steps=5, file_size=1600,
+                     config=config))
+    assert full.returncode == 0, full.stderr
     assert done.returncode == EXIT_SAFE_STOP, done.stderr
     line = _one_line(done.stderr)
     assert "failsafe disk_full" in line and "File too large (EFBIG)" in line
@@ -167,10 +174,11 @@ def test_a_full_step_log_is_a_failsafe_that_keeps_every_row(tmp_path):
     config = small_mission(tmp_path, samples_per_action=1)
     fly = ["fly", "--link", "kinematic", "--steps", "5", "--config", config, "--rerun", "off",
            "--quiet"]
-    full = limited_bopomdp([*fly, "--out", str(tmp_path / "full")])
-    assert full.returncode == 0, full.stderr
     # 1.6 kB: the header, the start row and two steps' rows (~1.3 kB), not a third.
-    done = limited_bopomdp([*fly, "--out", str(tmp_path / "capped")], file_size=1600)
+    full, done = concurrently(
+        lambda: limited_bopomdp([*fly, "--out", str(tmp_path / "full")]),
+        lambda: limited_bopomdp([*fly, "--out", str(tmp_path / "capped")], file_size=1600))
+    assert full.returncode == 0, full.stderr
     assert done.returncode == EXIT_SAFE_STOP, done.stderr
     line = _one_line(done.stderr)
     assert "failsafe disk_full" in line and "writing steps.csv: File too large (EFBIG)" in line
@@ -210,16 +218,20 @@ def test_a_full_disk_stops_an_experiment_safely_and_it_resumes(tmp_path):
     with room, the files are the uninterrupted run's. One worker: records in job order."""
     from flight.exits import EXIT_SAFE_STOP
 
-    full = limited_bopomdp([*EXPERIMENT, "--out", str(tmp_path / "full")])
+    # 3 kB: config.json (1.2 kB) and two or three ~750 B records, not all ten. Then 10 kB:
+    # the whole log (7.4 kB) and trials.csv (3 kB), not summary.json (14 kB).
+    caps = {3000: ("results/trials.jsonl", True), 10_000: ("summary.json", False)}
+    outs = {cap: tmp_path / f"capped{cap}" for cap in caps}
+    # The uninterrupted experiment and the capped ones are independent children: at once.
+    full, *capped = concurrently(
+        lambda: limited_bopomdp([*EXPERIMENT, "--out", str(tmp_path / "full")]),
+        *(lambda cap=cap: limited_bopomdp([*EXPERIMENT, "--out", str(outs[cap])],
+                                          file_size=cap) for cap in caps))
     assert full.returncode == 0, full.stderr
     reference = _records(tmp_path / "full" / "results" / "trials.jsonl")
     assert len(reference) == 10  # five planners, two trials
-    # 3 kB: config.json (1.2 kB) and two or three ~750 B records, not all ten. Then 10 kB:
-    # the whole log (7.4 kB) and trials.csv (3 kB), not summary.json (14 kB).
-    for cap, name, stopped in ((3000, "results/trials.jsonl", True),
-                               (10_000, "summary.json", False)):
-        out = tmp_path / f"capped{cap}"
-        done = limited_bopomdp([*EXPERIMENT, "--out", str(out)], file_size=cap)
+    for (cap, (name, stopped)), done in zip(caps.items(), capped, strict=True):
+        out = outs[cap]
         assert done.returncode == EXIT_SAFE_STOP, done.stderr
         line = _one_line(done.stderr)
         assert f"writing {name}" in line and "File too large (EFBIG)" in line, line
@@ -229,7 +241,9 @@ def test_a_full_disk_stops_an_experiment_safely_and_it_resumes(tmp_path):
         records = _records(out / "results" / "trials.jsonl")
         assert records == reference[:len(records)] and records  # what ran is kept
         assert (len(records) < len(reference)) == stopped
-        resumed = limited_bopomdp(["experiment", "--resume", str(out), "--quiet"])
+    resumes = concurrently(*(lambda out=out: limited_bopomdp(
+        ["experiment", "--resume", str(out), "--quiet"]) for out in outs.values()))
+    for out, resumed in zip(outs.values(), resumes, strict=True):
         assert resumed.returncode == 0, resumed.stderr
         for file in EXPERIMENT_FILES:
             assert (out / file).read_bytes() == (tmp_path / "full" / file).read_bytes(), file
@@ -267,17 +281,20 @@ def test_a_disk_turned_read_only_mid_flight_is_the_full_disk_failsafe(tmp_path, 
     folder, trigger = failing_disk
     fly = ["fly", "--link", "kinematic", "--steps", "8", "--config", small_mission(tmp_path),
            "--rerun", "off", "--quiet"]
-    full = limited_bopomdp([*fly, "--out", str(tmp_path / "full")])
-    assert full.returncode == 0, full.stderr
     run = folder / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *fly, "--out", str(run)],
-                            cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE,
-                            text=True)
-    while len(_rows(run / "steps.csv") if (run / "steps.csv").exists() else []) < 3:
-        assert proc.poll() is None, proc.stderr.read()  # the event: two steps logged
-        time.sleep(0.01)
-    trigger.write_text("test_full_disk: read-only mid-flight\n")
-    err = proc.communicate()[1]
+    # The uninterrupted flight, the oracle, flies meanwhile in a child of its own.
+    with ThreadPoolExecutor(1) as pool:
+        uninterrupted = pool.submit(limited_bopomdp, [*fly, "--out", str(tmp_path / "full")])
+        proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *fly, "--out", str(run)],
+                                cwd=Path(__file__).resolve().parents[1],
+                                stderr=subprocess.PIPE, text=True)
+        while len(_rows(run / "steps.csv") if (run / "steps.csv").exists() else []) < 3:
+            assert proc.poll() is None, proc.stderr.read()  # the event: two steps logged
+            time.sleep(0.01)
+        trigger.write_text("test_full_disk: read-only mid-flight\n")
+        err = proc.communicate()[1]
+        full = uninterrupted.result()
+    assert full.returncode == 0, full.stderr
     assert proc.returncode == EXIT_SAFE_STOP, err
     line = _one_line(err)
     # The kernel's remount meets the flight's next write as EROFS, or (the journal aborted
