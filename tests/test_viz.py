@@ -13,6 +13,7 @@ from flight.cli import main
 from flight.output.recorder import FlightRecorder, RecorderError, VizConfig
 from flight.output.rerun_logger import ENTITIES
 from flight.output.rrd import read_entities, recording_complete
+from tests.support import concurrently
 
 PER_STEP = ["world/belief", "world/path", "world/rays", "world/hits", "maps/std/image",
             "maps/error/image", "maps/path", "plots/reward", "plots/accumulated_reward",
@@ -98,19 +99,21 @@ def test_a_damaged_recording_is_one_line_for_check_screenshot_and_viewer(kinemat
     cut = tmp_path / "cut.rrd"
     whole = (kinematic_run / "flight.rrd").read_bytes()
     cut.write_bytes(whole[:2000])  # within its first messages: nothing readable
-    for argv in ([str(garbage), "--screenshot", str(tmp_path / "shot.png")],
-                 [str(cut), "--check"], [str(garbage)], [str(cut)]):
-        done = _view(*argv)
+    half = tmp_path / "half.rrd"
+    half.write_bytes(whole[: len(whole) // 2])
+    # Five independent commands: run at once (each a child of its own), checked in turn.
+    *damaged, halved = concurrently(*(lambda argv=argv: _view(*argv) for argv in (
+        [str(garbage), "--screenshot", str(tmp_path / "shot.png")], [str(cut), "--check"],
+        [str(garbage)], [str(cut)], [str(half)])))
+    for done in damaged:
         assert done.returncode == 2, done.stderr
         assert done.stderr.startswith("bopomdp: error: cannot read recording"), done.stderr
         assert done.stderr.count("\n") == 1, done.stderr
     assert not (tmp_path / "shot.png").exists()
     # Cut after its first chunks (a killed flight's: no footer), rerun's reader streams what
     # there is, and the viewer is asked for (no display here: that refusal, not the reader's).
-    half = tmp_path / "half.rrd"
-    half.write_bytes(whole[: len(whole) // 2])
     assert read_entities(half) and not recording_complete(half)
-    done = _view(str(half))
+    done = halved
     assert done.returncode == 2 and "no display to open the viewer" in done.stderr, done.stderr
 
 
