@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,7 @@ import pytest
 from flight.cli import main
 from flight.mission.resume import ResumeError, load_resume
 from flight.output.run_folder import LOCK_FILE
-from tests.support import sigkill_when_logged, sitl_process, stop_flights_after
+from tests.support import concurrently, sigkill_when_logged, sitl_process, stop_flights_after
 
 # steps.csv's and summary.json's wall-clock columns and keys: they time this machine, not
 # the flight, so no two runs share them.
@@ -75,10 +76,11 @@ def kinematic_reference(tmp_path_factory) -> Path:
 
 def test_kinematic_flights_killed_at_three_steps_resume_to_the_uninterrupted_files(
         tmp_path, capsys, kinematic_reference):
-    killed_at = []
-    for finished in (1, 5, 9):
-        out = tmp_path / f"killed-{finished}"
-        killed_at.append(_kill_after(KINEMATIC, out, finished))
+    # The three killed flights are independent children: flown (and killed) at once.
+    outs = {finished: tmp_path / f"killed-{finished}" for finished in (1, 5, 9)}
+    killed_at = concurrently(*(lambda f=finished, out=out: _kill_after(KINEMATIC, out, f)
+                               for finished, out in outs.items()))
+    for out in outs.values():
         assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
         assert "warning" not in capsys.readouterr().err
         assert_same_flight(out, kinematic_reference)
@@ -127,9 +129,12 @@ def test_every_kill_point_resumes_to_the_uninterrupted_files(tmp_path, capsys,
 
 def test_a_twin_flight_with_dropouts_resumes_to_the_uninterrupted_files(tmp_path, capsys):
     reference = tmp_path / "reference"
-    assert main([*TWIN, "--out", str(reference)]) == 0
     out = tmp_path / "killed"
-    assert 3 <= _kill_after(TWIN, out, 3) < 8
+    # The killed flight, a child, flies while this process flies the uninterrupted one.
+    with ThreadPoolExecutor(1) as pool:
+        killed = pool.submit(_kill_after, TWIN, out, 3)
+        assert main([*TWIN, "--out", str(reference)]) == 0
+        assert 3 <= killed.result() < 8
     assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
     assert "warning" not in capsys.readouterr().err
     assert_same_flight(out, reference)
