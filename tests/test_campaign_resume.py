@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -39,9 +40,12 @@ def _kill_mid_second_run(out: Path) -> None:
 
 def test_a_killed_campaign_resumes_to_the_unkilled_files(tmp_path, capsys):
     reference = tmp_path / "reference"
-    assert main([*CAMPAIGN, "--out", str(reference)]) == 0
     out = tmp_path / "killed"
-    _kill_mid_second_run(out)
+    # The killed campaign, a child, runs while this process runs the unkilled one.
+    with ThreadPoolExecutor(1) as pool:
+        killed = pool.submit(_kill_mid_second_run, out)
+        assert main([*CAMPAIGN, "--out", str(reference)]) == 0
+        killed.result()
     assert not any((out / name).exists() for name in TABLES)
     assert len(_outcomes(out)) == 1  # the fault-free run's; the spikes' was cut short
     cut = out / case_folder(parse_fault(SPIKES), 0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -47,8 +48,14 @@ KILL_TOTAL = 3 * 6
 
 def test_sigkilled_driver_resumes_to_the_uninterrupted_files(tmp_path):
     killed = tmp_path / "killed"
-    sigkill_when_logged([*KILL_ARGS, "--workers", "1", "--quiet", "--out", str(killed)],
-                        killed / RESULTS_FILE, 3, count=json_lines)
+    reference = tmp_path / "reference"
+    # The killed driver, a child, runs while this process runs the uninterrupted experiment.
+    with ThreadPoolExecutor(1) as pool:
+        kill = pool.submit(sigkill_when_logged, [*KILL_ARGS, "--workers", "1", "--quiet",
+                                                 "--out", str(killed)],
+                           killed / RESULTS_FILE, 3, count=json_lines)
+        assert main([*KILL_ARGS, "--workers", "2", "--quiet", "--out", str(reference)]) == 0
+        kill.result()
     done_before = len(_records(killed))
     assert 3 <= done_before < KILL_TOTAL
     assert not (killed / "summary.json").exists()
@@ -57,9 +64,6 @@ def test_sigkilled_driver_resumes_to_the_uninterrupted_files(tmp_path):
     records = _records(killed)
     assert len(records) == KILL_TOTAL  # the finished runs were not run again
     assert len({(r["planner"], r["trial"]) for r in records}) == KILL_TOTAL
-
-    reference = tmp_path / "reference"
-    assert main([*KILL_ARGS, "--workers", "2", "--quiet", "--out", str(reference)]) == 0
     _same_files(killed, reference)
 
 
