@@ -221,3 +221,15 @@ def concurrently(*calls: Callable[[], object]) -> list:
     with ThreadPoolExecutor(len(calls)) as pool:
         futures = [pool.submit(call) for call in calls]
         return [future.result() for future in futures]
+
+
+def beside_children(here: Callable[[], object], *children: Callable[[], object]) -> tuple:
+    """Call `here` in this thread (an in-process `main` installs signal handlers, which only
+    the main thread may) while `children`, each waiting on a child process of its own, run
+    in threads: (here's result, [the children's results]); an exception is re-raised."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(children)) as pool:
+        futures = [pool.submit(child) for child in children]
+        result = here()
+        return result, [future.result() for future in futures]

@@ -102,7 +102,7 @@ def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
     not 24 outcome lines of ~190 B, 4.5 kB). Each stops the campaign with EXIT_SAFE_STOP and
     one line; resumed with room, the unkilled files."""
     from flight.exits import EXIT_SAFE_STOP
-    from tests.support import concurrently, limited_bopomdp
+    from tests.support import beside_children, limited_bopomdp
 
     campaign = [*CAMPAIGN[:CAMPAIGN.index("--steps") + 1], "1",
                 *CAMPAIGN[CAMPAIGN.index("--steps") + 2:]]
@@ -111,12 +111,12 @@ def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
     caps = {600: "none-seed0: writing observations.csv: File too large (EFBIG)",
             3600: "writing runs.jsonl: File too large (EFBIG)"}
     outs = {cap: tmp_path / f"capped{cap}" for cap in caps}
-    # The unkilled campaign and the capped ones are independent children: at once.
-    unkilled, *capped = concurrently(
-        lambda: limited_bopomdp([*campaign, "--out", str(reference)]),
+    # The capped campaigns, children, run while this process runs the uncapped one.
+    unkilled, capped = beside_children(
+        lambda: main([*campaign, "--out", str(reference)]),
         *(lambda cap=cap: limited_bopomdp([*campaign, "--out", str(outs[cap])], file_size=cap)
           for cap in caps))
-    assert unkilled.returncode == 0, unkilled.stderr
+    assert unkilled == 0
     for (cap, words), done in zip(caps.items(), capped, strict=True):
         out = outs[cap]
         assert done.returncode == EXIT_SAFE_STOP, done.stderr
@@ -126,10 +126,8 @@ def test_a_full_disk_stops_a_campaign_safely_and_it_resumes(tmp_path):
         assert not (out / "faults.csv").exists()
         kept = _outcomes(out)
         assert kept == _outcomes(reference)[:len(kept)]  # whole lines, as the unkilled ones
-    resumes = concurrently(*(lambda out=out: limited_bopomdp(
-        ["faults", "--resume", str(out), "--workers", "1", "--quiet"]) for out in outs.values()))
-    for out, resumed in zip(outs.values(), resumes, strict=True):
-        assert resumed.returncode == 0, resumed.stderr
+    for out in outs.values():  # resumed with room
+        assert main(["faults", "--resume", str(out), "--workers", "1", "--quiet"]) == 0
         for name in TABLES:
             assert (out / name).read_bytes() == (reference / name).read_bytes(), name
 

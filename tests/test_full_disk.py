@@ -19,21 +19,34 @@ from pathlib import Path
 import pytest
 import trimesh
 
+from flight.cli import main
 from flight.exits import EXIT_PARTIAL, EXIT_SAFE_STOP
 from flight.mission.logs import SCREENED_COLUMNS
 from flight.output.recorder import viewer_executable
-from tests.support import concurrently, free_tcp_port, limited_bopomdp, sitl_process, small_mission
+from tests.support import (
+    beside_children,
+    free_tcp_port,
+    limited_bopomdp,
+    sitl_process,
+    small_mission,
+)
 
 RESULTS = ("summary.json", "reconstruction.ply", "belief.png")
 
 
+def _fly_args(tmp_path, out: str, *extra: str, steps: int = 3,
+              config: str | None = None) -> list[str]:
+    """`bopomdp fly` of the small mission; `config`: the mission file already written
+    (flights run at once must not rewrite the file another is reading)."""
+    return ["fly", "--link", "kinematic", "--steps", str(steps), "--config",
+            config or small_mission(tmp_path), "--out", str(tmp_path / out), *extra]
+
+
 def _fly(tmp_path, out: str, *extra: str, steps: int = 3, file_size: int = 0,
          config: str | None = None):
-    """`bopomdp fly` of the small mission in a child; `config`: the mission file already
-    written (flights run at once must not rewrite the file another is reading)."""
-    return limited_bopomdp(["fly", "--link", "kinematic", "--steps", str(steps), "--config",
-                            config or small_mission(tmp_path), "--out", str(tmp_path / out),
-                            *extra], file_size=file_size)
+    """_fly_args's flight in a child whose files may not grow past `file_size` bytes."""
+    return limited_bopomdp(_fly_args(tmp_path, out, *extra, steps=steps, config=config),
+                           file_size=file_size)
 
 
 def _one_line(stderr: str) -> str:
@@ -124,12 +137,13 @@ def _rows(path) -> list[list[str]]:
 def test_a_full_observation_log_is_a_failsafe_that_keeps_every_row(tmp_path):
     # The oracle: the same flight with room, whose logs the capped one's must begin with.
     # 1.6 kB: the header and two steps' readings (about 700 B a step), not the third.
+    # The capped flight, a child, flies while this process flies the uncapped one.
     config = small_mission(tmp_path)
-    full, done = concurrently(
-        lambda: _fly(tmp_path, "full", "--rerun", "off", steps=5, config=config),
+    full, (done,) = beside_children(
+        lambda: main(_fly_args(tmp_path, "full", "--rerun", "off", steps=5, config=config)),
         lambda: _fly(tmp_path, "capped", "--rerun", "off", steps=5, file_size=1600,
                      config=config))
-    assert full.returncode == 0, full.stderr
+    assert full == 0
     assert done.returncode == EXIT_SAFE_STOP, done.stderr
     line = _one_line(done.stderr)
     assert "failsafe disk_full" in line and "File too large (EFBIG)" in line
@@ -175,10 +189,11 @@ def test_a_full_step_log_is_a_failsafe_that_keeps_every_row(tmp_path):
     fly = ["fly", "--link", "kinematic", "--steps", "5", "--config", config, "--rerun", "off",
            "--quiet"]
     # 1.6 kB: the header, the start row and two steps' rows (~1.3 kB), not a third.
-    full, done = concurrently(
-        lambda: limited_bopomdp([*fly, "--out", str(tmp_path / "full")]),
+    # The capped flight, a child, flies while this process flies the uncapped one.
+    full, (done,) = beside_children(
+        lambda: main([*fly, "--out", str(tmp_path / "full")]),
         lambda: limited_bopomdp([*fly, "--out", str(tmp_path / "capped")], file_size=1600))
-    assert full.returncode == 0, full.stderr
+    assert full == 0
     assert done.returncode == EXIT_SAFE_STOP, done.stderr
     line = _one_line(done.stderr)
     assert "failsafe disk_full" in line and "writing steps.csv: File too large (EFBIG)" in line
@@ -194,9 +209,8 @@ def test_a_full_step_log_is_a_failsafe_that_keeps_every_row(tmp_path):
     assert readings == _rows(tmp_path / "full" / "observations.csv")[:len(readings)]
     assert int(readings[-1][0]) == len(capped) - 1  # the step whose row was refused
     # With room again, --resume flies the rest: the uninterrupted flight's files.
-    resumed = limited_bopomdp(["fly", "--resume", str(tmp_path / "capped"), "--rerun", "off",
-                               "--quiet"])
-    assert resumed.returncode == 0, resumed.stderr
+    assert main(["fly", "--resume", str(tmp_path / "capped"), "--rerun", "off",
+                 "--quiet"]) == 0
     assert ((tmp_path / "capped" / "observations.csv").read_bytes()
             == (tmp_path / "full" / "observations.csv").read_bytes())
     assert _without(_rows(tmp_path / "capped" / "steps.csv"), wall) == _without(reference, wall)
@@ -222,12 +236,12 @@ def test_a_full_disk_stops_an_experiment_safely_and_it_resumes(tmp_path):
     # the whole log (7.4 kB) and trials.csv (3 kB), not summary.json (14 kB).
     caps = {3000: ("results/trials.jsonl", True), 10_000: ("summary.json", False)}
     outs = {cap: tmp_path / f"capped{cap}" for cap in caps}
-    # The uninterrupted experiment and the capped ones are independent children: at once.
-    full, *capped = concurrently(
-        lambda: limited_bopomdp([*EXPERIMENT, "--out", str(tmp_path / "full")]),
+    # The capped experiments, children, run while this process runs the uncapped one.
+    full, capped = beside_children(
+        lambda: main([*EXPERIMENT, "--out", str(tmp_path / "full")]),
         *(lambda cap=cap: limited_bopomdp([*EXPERIMENT, "--out", str(outs[cap])],
                                           file_size=cap) for cap in caps))
-    assert full.returncode == 0, full.stderr
+    assert full == 0
     reference = _records(tmp_path / "full" / "results" / "trials.jsonl")
     assert len(reference) == 10  # five planners, two trials
     for (cap, (name, stopped)), done in zip(caps.items(), capped, strict=True):
@@ -241,10 +255,8 @@ def test_a_full_disk_stops_an_experiment_safely_and_it_resumes(tmp_path):
         records = _records(out / "results" / "trials.jsonl")
         assert records == reference[:len(records)] and records  # what ran is kept
         assert (len(records) < len(reference)) == stopped
-    resumes = concurrently(*(lambda out=out: limited_bopomdp(
-        ["experiment", "--resume", str(out), "--quiet"]) for out in outs.values()))
-    for out, resumed in zip(outs.values(), resumes, strict=True):
-        assert resumed.returncode == 0, resumed.stderr
+    for out in outs.values():  # resumed with room
+        assert main(["experiment", "--resume", str(out), "--quiet"]) == 0
         for file in EXPERIMENT_FILES:
             assert (out / file).read_bytes() == (tmp_path / "full" / file).read_bytes(), file
 
