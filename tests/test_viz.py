@@ -74,12 +74,14 @@ def test_rerun_off_writes_nothing(tmp_path):
     assert (out / "observations.csv").exists()
 
 
-def test_view_check_lists_the_recording(kinematic_run):
-    done = subprocess.run([sys.executable, "-m", "flight.cli", "view", str(kinematic_run),
-                           "--check"], capture_output=True, text=True, check=False)
-    assert done.returncode == 0
-    assert "/world/belief: 3 rows, 3 steps" in done.stdout
-    assert "/world/terrain: 1 rows, static" in done.stdout
+def test_view_check_lists_the_recording(kinematic_run, capsys):
+    # In this process: the listing is the subject (the damaged-recording test below runs
+    # `view` as a child, for what reaches the terminal).
+    capsys.readouterr()
+    assert main(["view", str(kinematic_run), "--check"]) == 0
+    listing = capsys.readouterr().out
+    assert "/world/belief: 3 rows, 3 steps" in listing
+    assert "/world/terrain: 1 rows, static" in listing
 
 
 def _view(*argv: str) -> subprocess.CompletedProcess:
