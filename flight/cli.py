@@ -295,9 +295,10 @@ def _sitl_parser(sub) -> None:
                       help="write setpoint timing and bad-frame counts as JSON on exit")
     sitl.add_argument("--stop-heartbeat-after", type=float, default=None, metavar="S",
                       help="testing: stop sending HEARTBEAT S wall seconds after arming")
-    sitl.add_argument("--range-fault", default=None, metavar="KIND[@S]",
+    sitl.add_argument("--range-fault", default=None, metavar="KIND[@S|@Dm]",
                       help=f"testing: DISTANCE_SENSOR goes {', '.join(RANGE_FAULTS)} (under "
-                           f"the minimum height above ground) S sim seconds after arming")
+                           f"the minimum height above ground) S sim seconds after arming, "
+                           f"or once the vehicle is D m from where it armed (e.g. low@1.5m)")
 
 
 def _faults_parser(sub) -> None:

@@ -29,7 +29,7 @@ from flight.links.mavlink.setpoints import GoTo  # noqa: E402
 from flight.links.protocol import LinkError  # noqa: E402
 from planner.actions import ActionSet, Pose  # noqa: E402
 from tests.support import free_udp_port  # noqa: E402
-from twin.sitl.link_faults import LOW_RANGE_M  # noqa: E402
+from twin.sitl.link_faults import LOW_RANGE_M, LinkFaults  # noqa: E402
 from twin.sitl.server import stop_vehicle  # noqa: E402
 
 FS = FailsafeConfig()  # the limits the CLI's link flies with
@@ -136,9 +136,13 @@ def test_geofence_breach_is_refused_and_nothing_outside_is_sent(tmp_path):
 @pytest.mark.parametrize("fault, reason", [("stuck", "range_stuck"),
                                            ("invalid", "range_invalid")])
 def test_distance_sensor_fault_is_rejected_and_counted(tmp_path, fault, reason):
-    # Fault from 6 sim s after arming: take-off (~3 s) and the 1 s hold are clean, the
-    # first action or two see good readings, the rest see the fault.
-    with _sitl(tmp_path, "--range-fault", f"{fault}@6") as (link, _):
+    # Fault once the vehicle is 1.5 m from where it armed: take-off, the hold and the first
+    # 1 m action are clean (tracking keeps it within 0.5 m of its plan); the fault comes in
+    # the second action or, if the turns curl it back, the third (five 1 m arcs of the
+    # tightest turn, 60 degrees, lie on a circle 1.91 m across, 1.65 m from the start after
+    # two), and the fifth sees nothing else. A time would count the hover while the client
+    # plans, five-fold at --speed 5 on a loaded machine: a 6 s fault once fell in step 1.
+    with _sitl(tmp_path, "--range-fault", f"{fault}@1.5m") as (link, _):
         rc, summary = _fly(tmp_path, link, 5)
     assert rc == 0 and summary["status"] == "completed"
     counts = summary["telemetry_rejected"]
@@ -151,6 +155,24 @@ def test_distance_sensor_fault_is_rejected_and_counted(tmp_path, fault, reason):
     assert len(last) >= 20 and all(r["valid"] == "0" for r in last)
     first = [r for r in rows if r["step"] == "1"]
     assert sum(r["valid"] == "1" for r in first) >= 4  # before the fault: readings good
+    if fault == "invalid":  # (a stuck reading passes 8 times, ~0.3 m, before it is caught)
+        # No reading passed from past 1.5 m: the rows log the estimated pose, within
+        # 0.25 m of the true one the trigger measures (the filter's error is centimetres;
+        # the vehicle moves 4 cm between two 25 Hz readings).
+        away = [np.hypot(float(r["x"]), float(r["y"])) for r in rows if r["valid"] == "1"]
+        assert max(away) < 1.5 + 0.25
+
+
+def test_a_range_fault_starts_at_its_time_or_its_distance_and_stays():
+    timed = LinkFaults(range_fault="low", range_fault_start=6.0)
+    assert timed.range_fault_at(100.0, None) is None  # not armed: no clock yet
+    assert [timed.range_fault_at(t, 10.0, 99.0) for t in (15.9, 16.0)] == [None, "low"]
+    placed = LinkFaults(range_fault="invalid", range_fault_after_m=1.5)
+    # The distance alone decides (the farthest the vehicle has been, so it stays on).
+    assert [placed.range_fault_at(1e6, 0.0, d) for d in (1.49, 1.5)] == [None, "invalid"]
+    assert placed.range_fault_at(0.0, None, 9.0) is None
+    with pytest.raises(ValueError, match="distance must be >= 0 m"):
+        LinkFaults(range_fault="low", range_fault_after_m=-1.0)
 
 
 def test_signed_flight_works_and_unsigned_sender_is_ignored(tmp_path):
@@ -205,10 +227,12 @@ HOLD_TOL_M = 1e-6  # the hold is one ENU point re-sent as the same float32 NED f
 
 
 def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys):
-    # From 10 sim s after arming (~2 s wall at 5x) the rangefinder reads 0.15 m, under the
-    # 0.3 m minimum height: take-off, the 1 s hold and the first actions fly clean.
-    with _sitl(tmp_path, "--range-fault", "low@10") as (link, stats_path):
-        rc, summary = _fly(tmp_path, link, 40)  # 40 actions take ~15 s: cut short at ~2 s
+    # Once the vehicle is 1.5 m from where it armed (in its second or third action, as in
+    # test_distance_sensor_fault_is_rejected_and_counted) the rangefinder reads 0.15 m,
+    # under the 0.3 m minimum height: take-off, the hold and the first action fly clean,
+    # and the fault meets it flying.
+    with _sitl(tmp_path, "--range-fault", "low@1.5m") as (link, stats_path):
+        rc, summary = _fly(tmp_path, link, 40)  # ~15 s of actions, cut short in the 2nd or 3rd
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == EXIT_SAFE_STOP
     assert len(err) == 1 and "failsafe low_altitude" in err[0]

@@ -20,24 +20,29 @@ from twin.sitl.server import serve
 
 def link_faults(args: argparse.Namespace) -> LinkFaults:
     """The vehicle's test-only faults from --stop-heartbeat-after S and --range-fault
-    KIND[@SIM_S]."""
+    KIND[@SIM_S | @DISTANCE_Mm]."""
     stop = args.stop_heartbeat_after
     if stop is not None and not stop >= 0:
         raise ConfigError(f"--stop-heartbeat-after must be >= 0, got {stop}")
-    kind, start = None, 0.0
+    kind, start, after_m = None, 0.0, None
     if args.range_fault is not None:
         kind, _, at = args.range_fault.partition("@")
+        metres = at.endswith("m")
         try:
-            start = float(at) if at else 0.0
+            value = float(at.removesuffix("m")) if at else 0.0
         except ValueError:
-            raise ConfigError(f"--range-fault takes KIND[@SIM_S], got {args.range_fault!r}") \
-                from None
-        if not (math.isfinite(start) and start >= 0):
-            raise ConfigError(f"--range-fault's @SIM_S must be a time >= 0 s, got {at!r}")
+            raise ConfigError(f"--range-fault takes KIND[@SIM_S] or KIND@METRESm, got "
+                              f"{args.range_fault!r}") from None
+        if not (math.isfinite(value) and value >= 0):
+            what = "distance >= 0 m" if metres else "time >= 0 s"
+            raise ConfigError(f"--range-fault's @{'METRESm' if metres else 'SIM_S'} must be a "
+                              f"{what}, got {at!r}")
         if kind not in RANGE_FAULTS:
             raise ConfigError(f"--range-fault must be one of {', '.join(RANGE_FAULTS)}, got "
                               f"{kind!r}")
-    return LinkFaults(heartbeat_stop_s=stop, range_fault=kind, range_fault_start=start)
+        start, after_m = (0.0, value) if metres else (value, None)
+    return LinkFaults(heartbeat_stop_s=stop, range_fault=kind, range_fault_start=start,
+                      range_fault_after_m=after_m)
 
 
 def run(args: argparse.Namespace, signing_key: bytes | None) -> int:

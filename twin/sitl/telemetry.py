@@ -68,6 +68,8 @@ class TelemetrySender:
         self.last_cm = 0  # the last valid reading sent, cm
         self.armed_wall: float | None = None  # first armed, wall s / sim s
         self.armed_sim: float | None = None
+        self.armed_xy: np.ndarray | None = None  # true position at the first arming, m
+        self.farthest_m = 0.0  # the true position's farthest horizontal distance from it
         self.next_heartbeat = -np.inf
 
     def rates_of(self, msg_id: int) -> MessageRates:
@@ -78,6 +80,15 @@ class TelemetrySender:
         """The faults' clocks start at the first arming."""
         if self.commander.armed and self.armed_wall is None:
             self.armed_wall, self.armed_sim = wall, self.quadrotor.time
+            self.armed_xy = self.quadrotor.true_state().position[:2]
+
+    def range_fault(self) -> str | None:
+        """The range fault active now (LinkFaults.range_fault_at)."""
+        q, faults = self.quadrotor, self.faults
+        if faults.range_fault_after_m is not None and self.armed_xy is not None:
+            away = float(np.hypot(*(q.true_state().position[:2] - self.armed_xy)))
+            self.farthest_m = max(self.farthest_m, away)
+        return faults.range_fault_at(q.time, self.armed_sim, self.farthest_m)
 
     # --- on the wall clock ------------------------------------------------------------------
     def send_wall_streams(self, wall: float) -> None:
@@ -157,18 +168,18 @@ class TelemetrySender:
                                    float(g[2]))
         if not rates.due(mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, now):
             return
-        cm, quality = self.range_cm()
-        if (self.stats.range_fault_wall is None
-                and self.faults.range_fault_at(now, self.armed_sim) is not None):
+        fault = self.range_fault()
+        cm, quality = self.range_cm(fault)
+        if self.stats.range_fault_wall is None and fault is not None:
             self.stats.range_fault_wall = time.monotonic()
         self.mav.distance_sensor_send(boot_ms, self.min_cm, self.max_cm, cm, 0, 0,
                                       mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0,
                                       signal_quality=quality)
 
-    def range_cm(self) -> tuple[int, int]:
-        """(current_distance cm, signal_quality): QUALITY_GOOD for a valid reading,
-        QUALITY_INVALID with current = max when the sensor model gave none (or a fault)."""
-        fault = self.faults.range_fault_at(self.quadrotor.time, self.armed_sim)
+    def range_cm(self, fault: str | None) -> tuple[int, int]:
+        """(current_distance cm, signal_quality) under the range fault `fault` (or None):
+        QUALITY_GOOD for a valid reading, QUALITY_INVALID with current = max when the
+        sensor model gave none (or a fault)."""
         if fault == "stuck":
             return self.last_cm or self.min_cm + 10, QUALITY_GOOD
         if fault == "low":
