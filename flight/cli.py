@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from importlib import metadata
 from typing import NoReturn
 
-from flight.exits import EXIT_INTERRUPTED, EXIT_USAGE
+from flight.exits import EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE
 from flight.interrupt import INTERRUPTED, quiet_interrupt
 
 with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their traceback
@@ -36,7 +36,8 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
     from flight.links.protocol import LinkError
     from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
     from flight.mission.config import MissionConfig as M
-    from flight.output.durable import os_error_line
+    from flight.output.console import guarded_streams, lost
+    from flight.output.durable import os_error_line, os_error_text
     from flight.output.recorder import MODES
     from flight.output.run_folder import release_all
     from planner.hyper import MEAN_MODELS
@@ -402,7 +403,23 @@ def _dispatch(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run `bopomdp`; returns the exit status (0, or 2 on bad input)."""
+    """Run `bopomdp`; returns the exit status (0, or 2 on bad input). Its stdout or stderr
+    refusing lines (a reader gone, a full device) drops them, never the run
+    (flight.output.console); a device that refused them turns status 0 into 1, said on
+    stderr when stderr is not the one."""
+    with guarded_streams():
+        status = _main(argv)
+        gone = lost()
+        if not gone or status != 0:
+            return status
+        if sys.stderr not in gone:
+            print(f"{PROG}: error: {gone[0].name} refused its lines "
+                  f"({os_error_text(gone[0].error)}): they were dropped; the run's files "
+                  f"are whole", file=sys.stderr)
+        return EXIT_PARTIAL
+
+
+def _main(argv: Sequence[str] | None) -> int:
     debug = os.environ.get("BOPOMDP_DEBUG") == "1"
     try:
         return _dispatch(build_parser().parse_args(argv), argv)
