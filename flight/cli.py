@@ -20,7 +20,7 @@ from importlib import metadata
 from typing import NoReturn
 
 from flight.exits import EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE
-from flight.interrupt import INTERRUPTED, quiet_interrupt
+from flight.interrupt import INTERRUPTED, Terminated, quiet_interrupt, stop_signals_interrupt
 
 with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their traceback
     from flight.config import ConfigError
@@ -422,7 +422,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(argv: Sequence[str] | None) -> int:
     debug = os.environ.get("BOPOMDP_DEBUG") == "1"
     try:
-        return _dispatch(build_parser().parse_args(argv), argv)
+        with stop_signals_interrupt():
+            return _dispatch(build_parser().parse_args(argv), argv)
     except (ValueError, OSError, LinkError) as exc:  # ConfigError, TerrainError, ...
         if debug:
             raise
@@ -436,6 +437,9 @@ def _main(argv: Sequence[str] | None) -> int:
         print(f"{PROG}: error: out of memory (a terrain, an area or a flight too large for "
               f"this machine)", file=sys.stderr)
         return EXIT_USAGE
+    except Terminated as exc:  # SIGTERM, SIGHUP: as a Ctrl-C (flight.interrupt)
+        print(exc.line, file=sys.stderr)
+        return exc.status
     except KeyboardInterrupt:
         print(INTERRUPTED, file=sys.stderr)
         return EXIT_INTERRUPTED

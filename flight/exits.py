@@ -9,7 +9,9 @@ EXIT_SAFE_STOP    stopped safely: a flight's failsafe (link lost, too low, geofe
                   read-only or failing disk), or an experiment or campaign such a disk
                   stopped; what finished is saved and `--resume` goes on once the cause is
                   gone;
-EXIT_INTERRUPTED  Ctrl-C (128 + SIGINT, what a shell reports for one).
+EXIT_INTERRUPTED  Ctrl-C (128 + SIGINT, what a shell reports for one); SIGTERM and SIGHUP
+                  end a command the same way with 128 + their number, 143 and 129
+                  (flight.interrupt.Terminated.status).
 """
 
 EXIT_PARTIAL = 1

@@ -1,21 +1,75 @@
-"""Ctrl-C: one line, exit status 130, whatever the command was doing.
+"""Ctrl-C: one line, exit status 130, whatever the command was doing; SIGTERM and SIGHUP
+(`kill PID`, `timeout`, a service manager's stop, a closed terminal) the same way, with
+128 + their number (143, 129).
 
 main() in flight.cli catches KeyboardInterrupt around each command; `quiet_interrupt`
 covers what comes before it, the command's imports (numpy, scipy, MuJoCo: seconds on a
 loaded machine), where a Ctrl-C used to print the import's whole traceback. The command's
 child processes ignore SIGINT from birth (flight.lifeline.sigint_ignored and
 ignore_ctrl_c), so theirs print nothing either.
+
+SIGTERM and SIGHUP used to end a command at once, as SIGKILL does: what was written was
+kept, but without a line, a held vehicle or a closed log. `stop_signals_interrupt()`
+raises `Terminated`, a KeyboardInterrupt, from them, so every Ctrl-C path (hold the
+vehicle, close the logs, say how to resume) runs for them too. A signal already ignored
+when the command starts (`nohup` ignores SIGHUP) stays ignored, and only the first one
+raises: the clean-up it starts is not cut short by a second.
 """
 
 from __future__ import annotations
 
 import contextlib
+import signal
 import sys
+import threading
 from collections.abc import Iterator
 
 from flight.exits import EXIT_INTERRUPTED
 
 INTERRUPTED = "bopomdp: interrupted"
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+class Terminated(KeyboardInterrupt):
+    """A stop signal (SIGTERM, SIGHUP), ended as a Ctrl-C is."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+    @property
+    def line(self) -> str:
+        return f"bopomdp: stopped by {signal.Signals(self.signum).name}"
+
+    @property
+    def status(self) -> int:
+        return 128 + self.signum  # what a shell reports for a process the signal killed
+
+
+@contextlib.contextmanager
+def stop_signals_interrupt() -> Iterator[None]:
+    """In the block, SIGTERM and SIGHUP raise Terminated in the main thread (the first one;
+    later ones are ignored while the command ends); then the handlers are as they were.
+    Elsewhere than the main thread the block does nothing (Python's handlers run there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    raised: list[int] = []
+
+    def handler(signum, _frame) -> None:
+        if not raised:
+            raised.append(signum)
+            raise Terminated(signum)
+
+    saved = {}
+    for signum in STOP_SIGNALS:
+        if signal.getsignal(signum) is not signal.SIG_IGN:
+            saved[signum] = signal.signal(signum, handler)
+    try:
+        yield
+    finally:
+        for signum, old in saved.items():
+            signal.signal(signum, old if old is not None else signal.SIG_DFL)
 
 
 @contextlib.contextmanager

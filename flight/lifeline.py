@@ -10,8 +10,8 @@ dependency: prctl(2) through ctypes, and the parent's pid.
 - `parent_gone(parent_pid)`: for a child with a loop of its own (the setpoint worker),
   which must do something first (land the vehicle) rather than be killed.
 - `sigint_ignored()` and `ignore_ctrl_c()`: children started in the one, calling the other
-  first, ignore Ctrl-C; the parent handles it, a Ctrl-C during the start included (held,
-  then delivered).
+  first, ignore Ctrl-C and SIGHUP; the parent handles them, one during the start included
+  (held, then delivered).
 
 The rerun recorder needs neither: it reads its parent's pipe, whose end closing is its
 parent's death, and it then finishes its file (flight.output.rerun_logger). The resource
@@ -34,6 +34,9 @@ import time
 from collections.abc import Iterator
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
+# What a command's children ignore, the command's to handle: Ctrl-C, and a closed
+# terminal's SIGHUP (to the whole group too; the command ends as on Ctrl-C, flight.interrupt).
+CHILD_IGNORED = (signal.SIGINT, signal.SIGHUP)
 CHECK_S = 0.5  # how often the watchdog looks at the parent pid
 
 
@@ -83,7 +86,11 @@ def start_resource_tracker() -> None:
 
     saved = os.environ.get("PYTHONWARNINGS")
     with environ({"PYTHONWARNINGS": f"{saved},{TRACKER_WARNINGS}" if saved
-                  else TRACKER_WARNINGS}):
+                  else TRACKER_WARNINGS}), _held(signal.SIGHUP):
+        # SIGHUP blocked in the tracker for good (it inherits the mask and unblocks only
+        # SIGINT and SIGTERM, which it ignores): a closed terminal's SIGHUP to the group
+        # killed it, and the command's relaunched one printed a KeyError traceback for
+        # every semaphore the first had registered. Held here, not lost.
         resource_tracker.ensure_running()
 
 
@@ -101,6 +108,16 @@ def environ(values: dict[str, str]) -> Iterator[None]:
                 os.environ.pop(key, None)
             else:
                 os.environ[key] = value
+
+
+@contextlib.contextmanager
+def _held(*signums: int) -> Iterator[None]:
+    """`signums` blocked in this thread for the block (pending ones delivered after)."""
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(signums))
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def started_from_main_thread() -> bool:
@@ -132,15 +149,13 @@ def sigint_ignored() -> Iterator[None]:
     if not started_from_main_thread():
         yield
         return
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
+    with _held(*CHILD_IGNORED):  # a held Ctrl-C is delivered when the block ends
         yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held Ctrl-C is delivered now
 
 
 def ignore_ctrl_c() -> None:
-    """First thing in a child started inside sigint_ignored(): ignore SIGINT, which drops a
-    Ctrl-C held since the start (the parent handles it). SIGINT stays blocked, as the
-    child inherited it: ignored either way."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    """First thing in a child started inside sigint_ignored(): ignore SIGINT and SIGHUP
+    (CHILD_IGNORED), which drops one held since the start (the parent handles it). They
+    stay blocked, as the child inherited them: ignored either way."""
+    for signum in CHILD_IGNORED:
+        signal.signal(signum, signal.SIG_IGN)

@@ -28,7 +28,7 @@ def serve(terrain: Terrain, port: int, host: str = "127.0.0.1", speed: float = 1
           seed: int = 0, duration: float | None = None, stats_path: Path | None = None,
           ready: Callable[[], None] | None = None,
           faults: LinkFaults | None = None, autopilot: Autopilot = PX4) -> SitlStats:
-    """Run the vehicle on udpin host:port until SIGTERM/SIGINT or `duration` wall s; write
+    """Run the vehicle on udpin host:port until SIGTERM/SIGHUP/SIGINT or `duration` wall s; write
     its SitlStats as JSON to `stats_path` on exit. `ready` is called once it listens. It
     speaks as system 1, component MAV_COMP_ID_AUTOPILOT1 (what ground stations look for)."""
     conn = open_connection(f"udpin:{host}:{port}", None, 1, mavlink.MAV_COMP_ID_AUTOPILOT1,
@@ -43,7 +43,11 @@ def serve(terrain: Terrain, port: int, host: str = "127.0.0.1", speed: float = 1
     def stop(*_):
         stopping[0] = True
 
-    old = signal.signal(signal.SIGTERM, stop)
+    # SIGHUP (its terminal closed) as SIGTERM: the --stats file is written either way. One
+    # already ignored (nohup) stays so.
+    stops = [signal.SIGTERM] + ([signal.SIGHUP] if signal.getsignal(signal.SIGHUP)
+                                 is not signal.SIG_IGN else [])
+    old = {signum: signal.signal(signum, stop) for signum in stops}
     t_end = None if duration is None else time.monotonic() + duration
     if ready is not None:
         ready()
@@ -65,7 +69,8 @@ def serve(terrain: Terrain, port: int, host: str = "127.0.0.1", speed: float = 1
     except (SystemExit, KeyboardInterrupt):
         pass
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for signum, handler in old.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
         conn.close()
         if stats_path is not None:
             Path(stats_path).write_text(json.dumps(vehicle.stats.summary(), indent=2) + "\n")

@@ -10,7 +10,10 @@ arrives, the next setpoint or heartbeat is due, or 5 ms pass for the mission's q
 4. sends the current stream's setpoint at the setpoint rate, refusing (and holding before)
    any outside the geofence, and the ground station's heartbeat at 1 Hz.
 A mission that dies without closing the link (SIGKILL) is seen in step 2 by its pid
-(flight.lifeline): the worker commands NAV_LAND and exits.
+(flight.lifeline): the worker commands NAV_LAND and exits. So does a close while a stream
+still flies the vehicle (a mission interrupted by Ctrl-C, SIGTERM or SIGHUP holds, then
+closes without landing): it left the vehicle hovering without setpoints, to the
+autopilot's own offboard-loss failsafe; a mission that landed stopped its stream first.
 
 Messages, over two multiprocessing queues:
   mission -> worker (inbox): ("send", message name, fields) a MAVLink message to send;
@@ -162,8 +165,7 @@ class SetpointWorker:
         process is gone (a SIGKILL runs no close): then the vehicle is told to land, not
         left flying the last stream."""
         if self.mission_pid is not None and parent_gone(self.mission_pid):
-            self.mav.command_long_send(self.target[0], self.target[1],
-                                       mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
+            self.land()
             return False
         while True:
             try:
@@ -172,6 +174,8 @@ class SetpointWorker:
                 return True
             op = item[0]
             if op == "close":
+                if self.stream is not None:  # still flying it: see the module docstring
+                    self.land()
                 self.outbox.put(("stats", dict(sent=self.sent, refused=self.refused,
                                                max_gap_s=self.max_gap)))
                 return False
@@ -185,6 +189,11 @@ class SetpointWorker:
                 self.start_stream(item[1], item[2], item[3], now)
             elif op == "stop_stream":
                 self.stream = None
+
+    def land(self) -> None:
+        """MAV_CMD_NAV_LAND, once, as the worker leaves a vehicle it was flying."""
+        self.mav.command_long_send(self.target[0], self.target[1],
+                                   mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
 
     def start_stream(self, stream_id: int, stream: Stream, t0: float | None,
                      now: float) -> None:
