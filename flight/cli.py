@@ -24,6 +24,7 @@ from flight.interrupt import INTERRUPTED, Terminated, quiet_interrupt, stop_sign
 
 with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their traceback
     from flight.config import ConfigError
+    from flight.environment import check_mujoco_gl, check_working_directory
     from flight.experiments.config import (
         BEHAVIOUR_DEFAULTS,
         DEFAULT_PLANNERS,
@@ -50,6 +51,7 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
 
 PROG = "bopomdp"
 COMMANDS = ("fly", "experiment", "sitl", "faults", "view")
+MUJOCO_COMMANDS = ("fly", "experiment", "sitl", "faults")  # those that may load the twin
 TERRAINS = ", ".join(GENERATORS)
 LIMITS_HELP = (f"Limits (flight.limits; past one, a one-line refusal before anything is "
                f"allocated): {describe_limits()}.")
@@ -374,6 +376,9 @@ def _dispatch(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     if args.command is None:
         raise UsageError(f"a command is required: one of {', '.join(COMMANDS)} (bopomdp "
                          f"--help, bopomdp COMMAND --help)")
+    check_working_directory()
+    if args.command in MUJOCO_COMMANDS:
+        check_mujoco_gl()
     for flag in ("out", "resume"):  # "" is the working directory to Path: never meant
         if getattr(args, flag, None) == "":
             raise UsageError(f"--{flag} must name a folder, got ''")

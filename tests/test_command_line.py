@@ -337,3 +337,45 @@ def test_a_home_that_cannot_hold_a_cache_adds_nothing_to_stderr(tmp_path):
                            str(tmp_path / "o")], capture_output=True, text=True, env=env,
                           check=False, timeout=300)
     assert done.returncode == 0 and done.stderr == "", done.stderr
+
+
+def test_a_deleted_working_directory_is_named(tmp_path, monkeypatch, capsys):
+    # Was "[Errno 2] No such file or directory" (multiprocessing's spawn asks for the
+    # working directory), even with --out an absolute path.
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    monkeypatch.chdir(gone)
+    gone.rmdir()
+    assert main([*FLY, "--steps", "2", "--out", str(tmp_path / "run")]) == 2
+    assert "the working directory no longer exists" in _one_error_line(capsys)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("command", [["fly", "--steps", "2"], ["sitl", "--duration", "1"],
+                                     ["experiment", "--link", "twin", "--trials", "1"]])
+def test_a_mujoco_gl_that_mujoco_refuses_is_named(tmp_path, monkeypatch, capsys, command):
+    # Was MuJoCo's RuntimeError traceback from `import mujoco` (fly), or every twin run of
+    # an experiment failing after its retries.
+    monkeypatch.setenv("MUJOCO_GL", "garbage")
+    out = [] if command[0] == "sitl" else ["--out", str(tmp_path / "run")]
+    assert main([*command, *out]) == 2
+    line = _one_error_line(capsys)
+    assert "MUJOCO_GL='garbage' is not a value MuJoCo accepts" in line and "egl" in line
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_mujoco_gl_in_any_case_and_spacing_is_mujocos():
+    import os
+
+    from flight.environment import check_mujoco_gl
+
+    saved = os.environ.get("MUJOCO_GL")
+    try:
+        for value in (" EGL ", "osmesa", "", "off"):  # MuJoCo lower-cases and strips too
+            os.environ["MUJOCO_GL"] = value
+            check_mujoco_gl()
+    finally:
+        if saved is None:
+            os.environ.pop("MUJOCO_GL", None)
+        else:
+            os.environ["MUJOCO_GL"] = saved
