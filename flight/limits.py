@@ -49,6 +49,19 @@ MIN_LENGTHSCALE_M = 1e-6
 # Kappa weighs sigma against the slope in Eq. traj_val_belief; the paper's are 1 to 10, and
 # past 1e6 the slope term is below a millionth of the reward (pure exploration) anyway.
 MAX_KAPPA = 1e6
+# A seed is recorded in run.json and config.json, and JSON readers that hold numbers as
+# doubles (jq, JavaScript) keep an integer exactly only up to 2^53 - 1: jq shows a seed of
+# 99999999999999999999999999 as 1e+26, a TOML seed = 1e30 is 1000000000000000019884624838656
+# (a float), so the seed read back would not be the seed flown.
+MAX_SEED = 2**53 - 1
+# A learned belief refits every refit_every steps after its first fit: past a flight's most
+# steps, no refit ever comes again (refit_every = 1e18 was "never", said no better).
+MAX_REFIT_EVERY = MAX_STEPS
+# The widest turn at least a degree: a turned action ends within L theta / 2 of the straight
+# one (theta in radians; 0.9 % of its length at 1 degree), so below it the discrete set's
+# +-turn actions duplicate the straight one (at 1e-300 degrees exactly, in floating point:
+# five identical splines) and the continuous turn has nothing to search.
+MIN_TURN_DEG = 1.0
 
 LIMITS = (
     ("readings a flight (steps x readings an action), exact belief", MAX_READINGS),
@@ -62,7 +75,7 @@ LIMITS = (
     ("trials or seeds", MAX_TRIALS), ("runs a sweep (cells x planners x trials)", MAX_RUNS),
     ("workers", MAX_WORKERS), ("retries", MAX_RETRIES),
     ("lengths and heights (m)", MAX_LENGTH_M), ("variances (m^2)", MAX_VARIANCE_M2),
-    ("kappa", MAX_KAPPA),
+    ("kappa", MAX_KAPPA), ("seed", MAX_SEED), ("refit_every", MAX_REFIT_EVERY),
 )
 
 

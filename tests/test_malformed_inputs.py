@@ -363,6 +363,38 @@ def test_a_magnitude_past_its_limit_is_one_line(tmp_path, capsys, line):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize(("line", "says"), [
+    # Each flew, exit 0, before: widening capped only by the iterations, a refit never
+    # coming, five identical straight splines, a seed JSON readers cannot hold exactly.
+    ("widen_k = 1e308", "at most 61 (the acquisition grid's points"),
+    ("refit_every = 1e18", "at most 8,192 (flight.limits)"),
+    ("discrete_turn_deg = 1e-300", "from 1 to 150 (flight.limits)"),
+    ("max_turn_deg = 0.5", "from 1 to 150 (flight.limits)"),
+    ("seed = 1e30", "at most 9,007,199,254,740,991 (flight.limits)"),
+    ("seed = 9007199254740992", "at most 9,007,199,254,740,991 (flight.limits)"),
+])
+def test_an_absurd_planner_or_seed_value_is_one_line(tmp_path, capsys, line, says):
+    (tmp_path / "m.toml").write_text(line + "\n")
+    err = _refused(capsys, [*FLY, "--config", str(tmp_path / "m.toml"),
+                            "--out", str(tmp_path / "o")])
+    assert line.split()[0] in err and says in err, err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv", [["experiment", "--seed", "9007199254740992"],
+                                  ["sitl", "--duration", "1", "--seed", "9007199254740992"]])
+def test_a_seed_past_what_json_holds_is_refused_everywhere(tmp_path, capsys, argv):
+    assert "at most 9,007,199,254,740,991" in _refused(capsys, [*argv, "--out",
+                                                                str(tmp_path / "o")]
+                                                        if argv[0] != "sitl" else argv)
+
+
+def test_the_largest_planner_values_and_seed_still_fly(tmp_path, capsys):
+    (tmp_path / "m.toml").write_text("widen_k = 61\nrefit_every = 8192\nmax_turn_deg = 1\n"
+                                     "seed = 9007199254740991\n")
+    assert main([*FLY, "--config", str(tmp_path / "m.toml"), "--out", str(tmp_path / "o")]) == 0
+
+
 def test_terrain_heights_past_their_limit_are_one_line(tmp_path, capsys):
     path = tmp_path / "deep.npy"
     np.save(path, np.full((5, 5), -1e308))  # a flat map: every check before the GP passed

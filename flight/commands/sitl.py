@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.config import ConfigError
+from flight.limits import MAX_SEED
 from flight.mission.streams import terrain_stream
 from flight.output.durable import can_write_file
 from twin.models.terrain_gen import make_terrain
@@ -49,8 +50,9 @@ def run(args: argparse.Namespace, signing_key: bytes | None) -> int:
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ConfigError(f"--duration must be a finite number of seconds > 0, got "
                           f"{args.duration}")
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
+    if not 0 <= args.seed <= MAX_SEED:
+        raise ConfigError(f"--seed must be a non-negative integer, at most {MAX_SEED:,} "
+                          f"(flight.limits), got {args.seed}")
     if args.stats:  # checked now, not when it is written at the end of a long session
         where = Path(args.stats)
         if not can_write_file(where):

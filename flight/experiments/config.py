@@ -49,7 +49,7 @@ from flight.config import (
     text,
     validate,
 )
-from flight.limits import MAX_DEPTH, MAX_RUNS, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
+from flight.limits import MAX_DEPTH, MAX_RUNS, MAX_SEED, MAX_STEPS, MAX_TRIALS, MAX_WORKERS
 from flight.mission.config import HYPER_MODES, TERRAIN_SIZE, MissionConfig, parse_terrain_size
 from planner.planners import PLANNERS
 from planner.reward import SIGMA_READINGS
@@ -170,7 +170,7 @@ class SweepSpec:
                                                                   "hyper modes")))
     trials: int = setting(DEFAULT_TRIALS, integer(1, high=MAX_TRIALS))
     steps: int = setting(50, integer(1, high=MAX_STEPS))
-    seed: int = setting(0, integer(0))
+    seed: int = setting(0, integer(0, high=MAX_SEED))
     link: str = setting("kinematic", one_of(EXPERIMENT_LINKS))
     mission: tuple[tuple[str, Any], ...] = field(default=())
 

@@ -37,10 +37,13 @@ from flight.limits import (
     MAX_RANGE_RATE_HZ,
     MAX_READINGS,
     MAX_READINGS_SPARSE,
+    MAX_REFIT_EVERY,
     MAX_SAMPLES,
+    MAX_SEED,
     MAX_STEPS,
     MAX_VARIANCE_M2,
     MIN_LENGTHSCALE_M,
+    MIN_TURN_DEG,
 )
 from planner.actions import MAX_TURN_DEG
 from planner.bo_mcts import ActionBO
@@ -83,8 +86,12 @@ MIN_SPEED = 0.05  # m/s: 20 s a metre; the twin tracks each spline at 500 Hz
 LEARNING_FLAGS = ("hyper", "mean_model", "refit_every", "first_fit_span", "terrain_scale",
                   "reward_units", "belief", "samples_per_action", "reward_points", "range_rate_hz",
                   "max_turn_deg", "discrete_turn_deg", "widen_k", "widen_batch")
-MAX_TURN = Rule(f"a number of degrees in (0, {MAX_TURN_DEG:g}]",
-                lambda v: is_number(v) and 0 < v <= MAX_TURN_DEG, float)
+MAX_TURN = Rule(f"a number of degrees from {MIN_TURN_DEG:g} to {MAX_TURN_DEG:g} "
+                f"(flight.limits)",
+                lambda v: is_number(v) and MIN_TURN_DEG <= v <= MAX_TURN_DEG, float)
+# Past the acquisition grid's points, floor(widen_k sqrt N) passes them from a node's first
+# visit: every node may widen to the whole grid at once, as with any larger k.
+MAX_WIDEN_K = float(ActionBO.grid)
 
 
 @dataclass(frozen=True)
@@ -109,16 +116,16 @@ class MissionConfig:
         readings, within one; at least one an action (range_rate_hz x action_length /
         speed >= 1). A MAVLink vehicle sends what its sensor sends; the limits assume
         this rate for it too.
-    max_turn_deg: the widest turn of an action, degrees (in (0, 150]): the discrete set
+    max_turn_deg: the widest turn of an action, degrees (in [1, 150]): the discrete set
         is the multiples of 30 degrees within +-max_turn_deg and +-max_turn_deg itself
         (60: the paper's five; 90: seven), and the continuous planners' turn spans it
         (planner.actions.turns_up_to).
-    discrete_turn_deg: the widest turn of the discrete set alone, degrees (in (0,
+    discrete_turn_deg: the widest turn of the discrete set alone, degrees (in [1,
         max_turn_deg]), or None for max_turn_deg (the default): the continuous planners
         seed each node with this set's turns and widen by BO over the whole
         +-max_turn_deg; the discrete planners fly this set (max_turn_deg 90 with 60: a
         continuous tree seeded with the paper's five that proposes the wider turns itself).
-    widen_k: the continuous planners' progressive-widening coefficient k (> 0): a node
+    widen_k: the continuous planners' progressive-widening coefficient k (in (0, 61]): a node
         holds at most max(offered, floor(k sqrt N)) children after N visits (planner/
         bo_mcts.py ActionBO; 0.5, the measured default: a larger k widens from fewer
         visits). The discrete planners ignore it.
@@ -151,7 +158,8 @@ class MissionConfig:
         log-normal priors whose medians are kernel_variance, lengthscale and the noise
         variance).
     mean_model: with hyper "learned", the prior mean: planner.hyper.MEAN_MODELS.
-    refit_every: with hyper "learned", refit the kernel every this many steps (> 0).
+    refit_every: with hyper "learned", refit the kernel every this many steps (in [1,
+        flight.limits.MAX_REFIT_EVERY]).
     first_fit_span: with hyper "learned", the first fit also waits until the readings'
         largest pairwise distance reaches this many metres (>= 0; 0, the default: it waits
         only for planner.hyper's min_points readings).
@@ -161,7 +169,7 @@ class MissionConfig:
     speed: ground speed along the splines, m/s (>= MIN_SPEED: slower, a 1 m action's
         reference at 500 Hz would outgrow memory).
     grid: the evaluation grid is grid x grid points over the terrain (>= 2).
-    seed: the seed of every random stream of the flight (>= 0).
+    seed: the seed of every random stream of the flight (in [0, flight.limits.MAX_SEED]).
     start: start pose (x m, y m, heading rad), or None to draw it from the seeded stream.
     """
 
@@ -176,7 +184,10 @@ class MissionConfig:
     range_rate_hz: float = setting(20.0, number(0, strict=True))
     max_turn_deg: float = setting(60.0, MAX_TURN)
     discrete_turn_deg: float | None = setting(None, optional(MAX_TURN))
-    widen_k: float = setting(ActionBO.widen_k, number(0, strict=True))
+    widen_k: float = setting(ActionBO.widen_k, number(
+        0, strict=True, high=MAX_WIDEN_K,
+        what=f"a positive number, at most {MAX_WIDEN_K:g} (the acquisition grid's points: "
+             f"past them a larger k changes nothing)"))
     widen_batch: int = setting(ActionBO.widen_batch, integer(1, high=ActionBO.grid))
     margin: float = setting(0.1, number(0, high=MAX_LENGTH_M))
     kappa: float = setting(10.0, number(0, high=MAX_KAPPA))
@@ -193,7 +204,7 @@ class MissionConfig:
     prior_mean: float = setting(0.0, LENGTH)
     hyper: str = setting("learned", one_of(HYPER_MODES))
     mean_model: str = setting("gls", one_of(MEAN_MODELS))
-    refit_every: int = setting(5, integer(1))
+    refit_every: int = setting(5, integer(1, high=MAX_REFIT_EVERY))
     first_fit_span: float = setting(0.0, number(0, high=MAX_LENGTH_M))
     variance_bounds: tuple[float, float] = setting((0.01, 100.0), VARIANCE_BOUNDS)
     lengthscale_bounds: tuple[float, float] = setting((0.2, 10.0), LENGTHSCALE_BOUNDS)
@@ -201,7 +212,7 @@ class MissionConfig:
     terrain_scale: float = setting(1.0, number(0, strict=True))
     speed: float = setting(1.0, number(MIN_SPEED, what=f"a speed of at least {MIN_SPEED} m/s"))
     grid: int = setting(50, integer(2, high=MAX_GRID))
-    seed: int = setting(0, integer(0))
+    seed: int = setting(0, integer(0, high=MAX_SEED))
     start: tuple[float, float, float] | None = setting(None, START)
 
     def __post_init__(self) -> None:
