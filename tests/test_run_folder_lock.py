@@ -165,6 +165,54 @@ def test_two_processes_writing_one_file_atomically_both_succeed_whole(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["shared.md"]  # no temporary left
 
 
+# write_atomic killed (SIGKILL) inside it, its temporary written and fsynced, not renamed.
+KILLED_WHILE_WRITING = """
+import os, signal, sys
+from flight.output import durable
+real = os.fsync
+def fsync(fd):
+    real(fd)
+    os.kill(os.getpid(), signal.SIGKILL)
+os.fsync = fsync
+durable.write_atomic(sys.argv[1], "half")
+"""
+# A live writer of the same file, in the middle of its write (its temporary there), until
+# its stdin closes.
+WRITING = """
+import os, sys
+from pathlib import Path
+target = Path(sys.argv[1])
+(target.parent / f".{target.name}.{os.getpid()}.tmp").write_text("busy")
+print("writing", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_a_killed_writers_temporary_goes_at_the_next_write_a_live_ones_stays(tmp_path):
+    # The temporary a SIGKILL inside write_atomic left stayed for ever (.summary.json.PID.tmp
+    # beside every resumed summary.json).
+    from flight.output.durable import write_atomic
+    from tests.support import ROOT
+
+    target = tmp_path / "summary.json"
+    killed = subprocess.run([sys.executable, "-c", KILLED_WHILE_WRITING, str(target)],
+                            cwd=ROOT, capture_output=True, text=True)
+    assert killed.returncode == -9, killed.stderr
+    stale = [p.name for p in tmp_path.iterdir()]
+    assert len(stale) == 1 and stale[0].startswith(".summary.json.") and not target.exists()
+    live = subprocess.Popen([sys.executable, "-c", WRITING, str(target)], cwd=ROOT,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert live.stdout.readline() == "writing\n"
+        (tmp_path / ".other.json.1.tmp").write_text("")  # another file's: not this one's
+        write_atomic(target, "whole")
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            [".other.json.1.tmp", f".summary.json.{live.pid}.tmp", "summary.json"])
+        assert target.read_text() == "whole"
+    finally:
+        live.communicate("")
+
+
 def _lock_is_free(lock_path: Path) -> bool:
     """Whether another open of `lock_path` could take its lock now (flock locks belong to
     an open file, so a second open in this process contends as another process would)."""

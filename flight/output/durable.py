@@ -4,7 +4,8 @@ Logs are appended a whole record at a time, fsynced before the write returns (`A
 a kill leaves whole rows of every finished write, at worst a torn last line the reader
 drops; a full disk leaves whole rows only (the refused record is cut back). Finished files
 are written to a temporary sibling and renamed over the target (`write_atomic`): a reader
-sees the old file or the new one, never a mix, and a full disk leaves the old one.
+sees the old file or the new one, never a mix, and a full disk leaves the old one; the
+temporaries a killed writer left are removed by the next write of the file.
 """
 
 from __future__ import annotations
@@ -159,6 +160,33 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     except OSError as exc:  # a folder in the file's place, say: the temporary goes too
         tmp.unlink(missing_ok=True)
         raise OSError(exc.errno, exc.strerror, str(path)) from None
+    remove_stale_temporaries(path)
+
+
+def remove_stale_temporaries(path: Path) -> None:
+    """Remove the `.NAME.PID.tmp` siblings of `path` whose process is gone: a command
+    killed inside write_atomic (SIGKILL, a power cut) left its temporary, and nothing else
+    ever would remove it. A pid that lives (or whose process is another user's) is kept:
+    it may be writing now. (Pids are this machine's: a folder two machines write at once
+    over a network filesystem is outside what the run-folder lock promises anyway.)"""
+    prefix = f".{path.name}."
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(path.parent):
+            pid = entry.name[len(prefix):-len(".tmp")]
+            if (entry.name.startswith(prefix) and entry.name.endswith(".tmp")
+                    and pid.isdigit() and not _alive(int(pid))):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: another user's process
+        return True
+    return True
 
 
 def jsonable(value: Any) -> Any:
