@@ -182,8 +182,26 @@ def json_lines(path: Path) -> int:
         return 0
 
 
+SHM = Path("/dev/shm")
+
+
+def mapped_semaphores(pids: set[int]) -> set[Path]:
+    """The named semaphores (/dev/shm/sem.mp-*: multiprocessing's queue locks under spawn)
+    the processes `pids` have mapped, read from /proc/PID/maps."""
+    found = set()
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/maps") as fh:
+                maps = fh.read()
+        except OSError:  # it exited meanwhile
+            continue
+        found |= {Path(word) for word in maps.split()
+                  if word.startswith(f"{SHM}/sem.mp-")}
+    return found
+
+
 def sigkill_when_logged(argv: list[str], log: Path, rows: int,
-                        count: Callable[[Path], int] = csv_rows) -> None:
+                        count: Callable[[Path], int] = csv_rows) -> set[Path]:
     """Run `bopomdp ARGV` in a child and SIGKILL it once `log` holds `rows` records by
     `count` (CSV data rows unless told; the event: the logged record, or the child's exit,
     which fails: no wall-clock bound). Fails unless the child died
@@ -192,7 +210,12 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int,
     the machine takes them): a worker that outlived its driver for a moment (its lifeline
     checks every CHECK_S when PR_SET_PDEATHSIG cannot serve) could otherwise log further
     rows after the event, the flight the kill was to cut short finished (tests/test_orphans.py
-    checks that workers die with their driver)."""
+    checks that workers die with their driver).
+
+    The group's SIGKILL takes multiprocessing's resource tracker too, which would have
+    unlinked the pool's named semaphores: they stayed in /dev/shm (189 files after some
+    suites). So the semaphores the group's processes had mapped just before the kill are
+    removed after it, those alone (other programs' are not touched); returns them."""
     proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *argv], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
@@ -200,8 +223,11 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int,
         while count(log) < rows:
             assert proc.poll() is None, proc.stderr.read().decode()
             time.sleep(0.005)
+        semaphores = mapped_semaphores({proc.pid} | descendants(proc.pid))
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
+        for path in semaphores:
+            path.unlink(missing_ok=True)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -210,3 +236,4 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int,
             os.killpg(proc.pid, signal.SIGKILL)
         proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL  # killed, not finished
+    return semaphores

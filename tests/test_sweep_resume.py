@@ -46,8 +46,10 @@ KILL_TOTAL = 3 * 6
 
 def test_sigkilled_driver_resumes_to_the_uninterrupted_files(tmp_path):
     killed = tmp_path / "killed"
-    sigkill_when_logged([*KILL_ARGS, "--workers", "1", "--quiet", "--out", str(killed)],
-                        killed / RESULTS_FILE, 3, count=json_lines)
+    semaphores = sigkill_when_logged([*KILL_ARGS, "--workers", "1", "--quiet", "--out",
+                                      str(killed)], killed / RESULTS_FILE, 3, count=json_lines)
+    # The pool's queue locks, which the killed resource tracker left in /dev/shm: removed.
+    assert semaphores and not any(path.exists() for path in semaphores), semaphores
     done_before = len(_records(killed))
     assert 3 <= done_before < KILL_TOTAL
     assert not (killed / "summary.json").exists()
