@@ -492,3 +492,26 @@ def test_an_endless_file_is_refused_not_read_for_ever(tmp_path, capsys, argv):
     # the fix, for that reason: a 20 s probe grew without end).
     assert "more than" in _refused(capsys, [*argv, "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+def _deep(tmp_path, length: int) -> str:
+    """A path under tmp_path of `length` bytes, in 200-byte folder names (NAME_MAX: 255)."""
+    path = str(tmp_path / "deep")
+    while len(path) + 201 < length:
+        path += "/" + "d" * 200
+    return path + "/" + "e" * (length - len(path) - 1)
+
+
+@pytest.mark.parametrize("command", [FLY, ["experiment", "--trials", "1", "--steps", "1",
+                                           "--quiet"], ["faults", "--seeds", "1"]])
+def test_an_output_folder_too_deep_for_its_files_is_refused_before_it_is_made(
+        tmp_path, capsys, command):
+    # A 4,080-byte --out was made (its parents too), then the flight refused at its first
+    # log ("observations.csv: File name too long") and left the folder and its .lock.
+    err = _refused(capsys, [*command, "--out", _deep(tmp_path, 4080)])
+    assert "(PATH_MAX)" in err and "at most 3,807 bytes" in err, err
+    assert not (tmp_path / "deep").exists()
+
+
+def test_an_output_folder_within_the_room_flies(tmp_path):
+    assert main([*FLY, "--out", _deep(tmp_path, 3807)]) == 0

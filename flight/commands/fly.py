@@ -308,10 +308,11 @@ def check_replaceable(path: Path, force: bool) -> None:
 def _measured(folder: RunFolder) -> bool:
     """Whether the flight logged any reading (then its folder is kept, whatever failed)."""
     path = folder / OBSERVATIONS_FILE
-    if not path.exists():
+    try:
+        with path.open() as fh:
+            return sum(1 for _ in fh) > 1
+    except OSError:  # not there, or not readable: nothing measured that could be kept
         return False
-    with path.open() as fh:
-        return sum(1 for _ in fh) > 1
 
 
 def run(args, flags: dict[str, Any], signing_key: bytes | None = None) -> int:

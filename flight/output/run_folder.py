@@ -26,6 +26,9 @@ LOCK_FILE = ".lock"
 _HELD: dict[Path, int] = {}  # folder (resolved) -> the open lock file this process holds
 
 
+# What a run writes below its folder: a sub-folder (a sweep's cell, a campaign's run) of at
+# most NAME_MAX bytes and a file in it ("results/trials.jsonl", "observations.csv").
+PATH_ROOM = 255 + 1 + 32
 LOCK_TRIES = 100  # a lock file removed this often under us is not a discarding command
 
 
@@ -182,6 +185,7 @@ def open_folder(path: str | Path | None, prefix: str) -> RunFolder:
     if path is None:
         return default_folder(prefix)
     path = Path(path)
+    check_path_room(path)
     created = not path.exists()
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -191,6 +195,23 @@ def open_folder(path: str | Path | None, prefix: str) -> RunFolder:
     folder = RunFolder(path, created)  # the lock first: nothing is written into a held folder
     check_writable(path)
     return folder
+
+
+def check_path_room(path: Path) -> None:
+    """ConfigError unless the files a run writes below `path` fit the system's longest
+    path (PATH_MAX, 4096 bytes on Linux): a folder that fitted while its files did not was
+    made, then the flight refused at its first log ("observations.csv: File name too
+    long"), and the folder (its .lock, the parents made for it) was left behind."""
+    absolute = os.fsencode(os.path.abspath(path))
+    try:
+        limit = os.pathconf("/", "PC_PATH_MAX")
+    except (OSError, ValueError):
+        limit = 4096
+    if len(absolute) + 1 + PATH_ROOM > limit:
+        raise ConfigError(f"the output folder's path is {len(absolute):,} bytes long: the "
+                          f"run's files below it would pass the system's limit of "
+                          f"{limit:,} bytes a path (PATH_MAX); choose a folder at most "
+                          f"{limit - 1 - PATH_ROOM:,} bytes long")
 
 
 def open_new_folder(path: str | Path | None, prefix: str, own_files: Iterable[str] = (),
