@@ -458,6 +458,20 @@ def test_a_sitl_port_in_use_or_a_bad_host_is_named(capsys):
     assert "cannot listen on udp no-such-host.invalid" in err
 
 
+def test_a_fly_link_port_in_use_is_named_in_words(tmp_path, capsys):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        err = _refused(capsys, [*FLY[:1], "--link", f"udpin:127.0.0.1:{port}", "--steps", "1",
+                                "--link-timeout", "5", "--quiet", "--rerun", "off",
+                                "--out", str(tmp_path / "o")])
+    # Was "cannot open udpin:...: [Errno 98] Address already in use".
+    assert f"cannot open udpin:127.0.0.1:{port}: Address already in use" in err, err
+    assert "Errno" not in err and not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("doc", ["{tmp}/no/such/folder/faults.md", "{tmp}/plain.md"])
 def test_a_bad_campaign_doc_is_refused_before_any_flight(tmp_path, capsys, doc):
     # Refused only after every flight of the campaign, when the table was written into it.

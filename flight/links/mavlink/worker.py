@@ -68,7 +68,8 @@ def run_worker(device: str, baud: int | None, signing_key: bytes | None, fence: 
     try:
         conn = open_connection(device, baud, GCS_SYSTEM, GCS_COMPONENT, signing_key)
     except Exception as exc:  # socket errors, bad device: reported as one line
-        outbox.put(("error", f"cannot open {device}: {exc}"))
+        words = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        outbox.put(("error", f"cannot open {device}: {words}"))  # not "[Errno 98] ..."
         return
     outbox.put(("ready",))  # the link's timeouts start now, not at the (slow) spawn
     try:
