@@ -19,8 +19,17 @@ from collections.abc import Sequence
 from importlib import metadata
 from typing import NoReturn
 
-from flight.exits import EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE
-from flight.interrupt import INTERRUPTED, Terminated, quiet_interrupt, stop_signals_interrupt
+from flight.output.console import open_closed_standard_streams
+
+open_closed_standard_streams()  # before any file is opened: none may take their numbers
+
+from flight.exits import EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE  # noqa: E402
+from flight.interrupt import (  # noqa: E402
+    INTERRUPTED,
+    Terminated,
+    quiet_interrupt,
+    stop_signals_interrupt,
+)
 
 with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their traceback
     from flight.config import ConfigError

@@ -73,3 +73,23 @@ def test_an_experiment_with_stderr_on_a_full_device_writes_its_tables(tmp_path):
     assert b"Random" in done.stdout and b"Myopic" in done.stdout, done.stdout
     assert (out / "table1.md").is_file()
     assert len((out / "results" / "trials.jsonl").read_text().splitlines()) == 2
+
+
+def _closed_standard_streams() -> None:
+    """In the child before exec: stdin, stdout and stderr closed (`<&- >&- 2>&-`)."""
+    for fd in (0, 1, 2):
+        os.close(fd)
+
+
+def test_an_experiment_with_its_standard_streams_closed_writes_its_tables(tmp_path):
+    # Was exit 1 and no tables: Python set sys.stderr to None (the first retry note died in
+    # an AttributeError), and the files opened next took descriptors 0-2, which every
+    # worker then inherited as its stdin, stdout and stderr.
+    out = tmp_path / "e"
+    done = subprocess.run([sys.executable, "-m", "flight.cli", *EXPERIMENT, "--out", str(out)],
+                          cwd=tmp_path, timeout=300, preexec_fn=_closed_standard_streams)
+    assert done.returncode == 0
+    assert (out / "table1.md").is_file()
+    lines = (out / "results" / "trials.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and all(json.loads(line)["planner"] for line in lines)
+    assert (out / ".lock").read_text().strip().isdigit()  # its pid, nothing else written in

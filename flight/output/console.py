@@ -7,6 +7,12 @@ the write's OSError inside the command, and the flight or experiment stopped the
 `guarded_streams()` wraps sys.stdout and sys.stderr for a command: a write or flush the OS
 refuses points the stream's file descriptor at /dev/null (so the interpreter's last flush
 and whatever else writes to it succeed, silently) and is remembered in `lost()`.
+
+`open_closed_standard_streams()`, first thing in the command: a descriptor 0, 1 or 2 that
+was closed (`>&-`, `2>&-`, `<&-`) is opened on /dev/null. Closed, the next file opened took
+its number (the run folder's .lock, a log), every child inherited that file as its
+stdout or stderr, and Python had set sys.stderr to None: `experiment 2>&-` died in an
+AttributeError on its first retry note, exit 1, its runs failed.
 """
 
 from __future__ import annotations
@@ -17,6 +23,23 @@ import os
 import sys
 from collections.abc import Iterator
 from typing import TextIO
+
+STANDARD = ((0, "stdin", "r"), (1, "stdout", "w"), (2, "stderr", "w"))
+
+
+def open_closed_standard_streams() -> None:
+    """Open each closed standard descriptor on /dev/null, and give Python a stream for it
+    (it sets sys.stdin/stdout/stderr to None for one closed at start)."""
+    for fd, name, mode in STANDARD:
+        try:
+            os.fstat(fd)
+        except OSError:
+            null = os.open(os.devnull, os.O_RDWR)
+            if null != fd:
+                os.dup2(null, fd)
+                os.close(null)
+            if getattr(sys, name) is None:
+                setattr(sys, name, open(fd, mode, closefd=False, errors="backslashreplace"))
 
 
 class DroppingStream:
