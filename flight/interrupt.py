@@ -65,11 +65,26 @@ def stop_signals_interrupt() -> Iterator[None]:
     for signum in STOP_SIGNALS:
         if signal.getsignal(signum) is not signal.SIG_IGN:
             saved[signum] = signal.signal(signum, handler)
+    _ACTIVE.append((handler, tuple(saved)))
     try:
         yield
     finally:
+        _ACTIVE.pop()
         for signum, old in saved.items():
             signal.signal(signum, old if old is not None else signal.SIG_DFL)
+
+
+_ACTIVE: list = []  # (handler, its signals) of the stop_signals_interrupt blocks open
+
+
+def reclaim_stop_signals() -> None:
+    """Install the open stop_signals_interrupt block's handler again, after a library set
+    its own: ray.init makes SIGTERM a bare sys.exit(15) (and Ray's C++ core printed six
+    lines of "*** SIGTERM received ..."), no line, no resume hint."""
+    if _ACTIVE and threading.current_thread() is threading.main_thread():
+        handler, signums = _ACTIVE[-1]
+        for signum in signums:
+            signal.signal(signum, handler)
 
 
 @contextlib.contextmanager

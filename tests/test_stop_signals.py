@@ -134,3 +134,17 @@ def test_an_interrupted_mavlink_flight_lands_the_vehicle(tmp_path, sig, target, 
         _no_child_left(children)
     commands = [c[1] for c in json.loads(stats.read_text())["command_log"]]
     assert 21 in commands, commands  # MAV_CMD_NAV_LAND
+
+
+def test_sigterm_to_an_experiment_on_ray_is_ours_not_rays(tmp_path):
+    # ray.init set SIGTERM to a bare sys.exit(15), and Ray's C++ core printed six lines of
+    # "*** SIGTERM received ...": exit 15, no resume hint.
+    pytest.importorskip("ray")
+    status, lines, children = _signalled(
+        tmp_path, "trials.jsonl", 1, "SIGTERM", "self",
+        ["experiment", "--executor", "ray", "--workers", "1", "--planners", "random",
+         "--trials", "3", "--steps", "3", "--quiet", "--out", "exp"])
+    assert status == 143, lines
+    assert len(lines) == 2 and "--resume exp" in lines[0], lines
+    assert lines[1] == "bopomdp: stopped by SIGTERM"
+    _no_child_left(children)  # the private Ray's processes

@@ -42,6 +42,7 @@ from typing import Any, Protocol
 from flight.config import ConfigError, integer, one_of, optional, setting, validate
 from flight.experiments.config import ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
+from flight.interrupt import reclaim_stop_signals
 from flight.lifeline import (
     die_with_parent,
     environ,
@@ -335,6 +336,7 @@ class RayExecutor:
                 raise ConfigError(f"cannot connect to Ray at {self.address or 'local'}: "
                                   f"{' '.join(str(exc).split())}") from None
             self._started = True
+            reclaim_stop_signals()  # ray.init took SIGTERM
         if not self.workers:
             self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         # max_retries=0: the driver retries (uniformly for task errors and lost workers).
