@@ -139,7 +139,7 @@ def test_an_interrupted_mavlink_flight_lands_the_vehicle(tmp_path, sig, target, 
 def test_sigterm_to_an_experiment_on_ray_is_ours_not_rays(tmp_path):
     # ray.init set SIGTERM to a bare sys.exit(15), and Ray's C++ core printed six lines of
     # "*** SIGTERM received ...": exit 15, no resume hint.
-    pytest.importorskip("ray")
+    import ray  # noqa: F401 (the 'cluster' extra, which `make test` installs: never skipped)
     status, lines, children = _signalled(
         tmp_path, "trials.jsonl", 1, "SIGTERM", "self",
         ["experiment", "--executor", "ray", "--workers", "1", "--planners", "random",
