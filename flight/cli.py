@@ -26,7 +26,7 @@ open_closed_standard_streams()  # before any file is opened: none may take their
 from flight.exits import EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE  # noqa: E402
 from flight.interrupt import (  # noqa: E402
     INTERRUPTED,
-    Terminated,
+    as_stop_signal,
     quiet_interrupt,
     stop_signals_interrupt,
 )
@@ -451,12 +451,10 @@ def _main(argv: Sequence[str] | None) -> int:
         print(f"{PROG}: error: out of memory (a terrain, an area or a flight too large for "
               f"this machine)", file=sys.stderr)
         return EXIT_USAGE
-    except Terminated as exc:  # SIGTERM, SIGHUP: as a Ctrl-C (flight.interrupt)
-        print(exc.line, file=sys.stderr)
-        return exc.status
-    except KeyboardInterrupt:
-        print(INTERRUPTED, file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:
+        stop = as_stop_signal(exc)  # SIGTERM, SIGHUP: as a Ctrl-C (flight.interrupt)
+        print(INTERRUPTED if stop is None else stop.line, file=sys.stderr)
+        return EXIT_INTERRUPTED if stop is None else stop.status
     finally:
         release_all()  # the run folders' writer locks end with the command
 

@@ -54,7 +54,8 @@ def stop_signals_interrupt() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    raised: list[int] = []
+    raised = _RECEIVED
+    raised.clear()
 
     def handler(signum, _frame) -> None:
         if not raised:
@@ -75,6 +76,16 @@ def stop_signals_interrupt() -> Iterator[None]:
 
 
 _ACTIVE: list = []  # (handler, its signals) of the stop_signals_interrupt blocks open
+_RECEIVED: list[int] = []  # the stop signal the last block raised Terminated for
+
+
+def as_stop_signal(exc: KeyboardInterrupt) -> Terminated | None:
+    """The Terminated a KeyboardInterrupt stands for, or None for a Ctrl-C: Ray's C++ wait
+    turns any exception a signal handler raises into a plain KeyboardInterrupt (a SIGHUP
+    to an experiment on Ray said "bopomdp: interrupted", status 130)."""
+    if isinstance(exc, Terminated):
+        return exc
+    return Terminated(_RECEIVED[0]) if _RECEIVED else None
 
 
 def reclaim_stop_signals() -> None:

@@ -139,12 +139,32 @@ def test_an_interrupted_mavlink_flight_lands_the_vehicle(tmp_path, sig, target, 
 def test_sigterm_to_an_experiment_on_ray_is_ours_not_rays(tmp_path):
     # ray.init set SIGTERM to a bare sys.exit(15), and Ray's C++ core printed six lines of
     # "*** SIGTERM received ...": exit 15, no resume hint.
+    sig, target = "SIGTERM", "self"
     import ray  # noqa: F401 (the 'cluster' extra, which `make test` installs: never skipped)
     status, lines, children = _signalled(
-        tmp_path, "trials.jsonl", 1, "SIGTERM", "self",
+        tmp_path, "trials.jsonl", 1, sig, target,
         ["experiment", "--executor", "ray", "--workers", "1", "--planners", "random",
          "--trials", "3", "--steps", "3", "--quiet", "--out", "exp"])
-    assert status == 143, lines
+    assert status == 128 + getattr(signal, sig), lines
     assert len(lines) == 2 and "--resume exp" in lines[0], lines
-    assert lines[1] == "bopomdp: stopped by SIGTERM"
+    assert lines[1] == f"bopomdp: stopped by {sig}"
     _no_child_left(children)  # the private Ray's processes
+
+
+def test_a_stop_signal_a_library_turned_into_a_plain_keyboardinterrupt_is_still_named():
+    # Ray's C++ wait turns whatever a signal handler raised into a plain KeyboardInterrupt:
+    # a SIGHUP to an experiment on Ray said "bopomdp: interrupted", status 130.
+    from flight.interrupt import Terminated, as_stop_signal, stop_signals_interrupt
+
+    with pytest.raises(KeyboardInterrupt) as info:
+        with stop_signals_interrupt():
+            try:
+                signal.raise_signal(signal.SIGHUP)  # the handler runs before this returns
+            except Terminated:
+                raise KeyboardInterrupt from None  # what Ray's check_status raises
+    stop = as_stop_signal(info.value)
+    assert stop is not None and stop.status == 129 and stop.line.endswith("SIGHUP")
+    with pytest.raises(KeyboardInterrupt) as info:
+        with stop_signals_interrupt():
+            raise KeyboardInterrupt  # a Ctrl-C, the next command in this process
+    assert as_stop_signal(info.value) is None
