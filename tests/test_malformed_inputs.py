@@ -529,3 +529,15 @@ def test_an_output_folder_too_deep_for_its_files_is_refused_before_it_is_made(
 
 def test_an_output_folder_within_the_room_flies(tmp_path):
     assert main([*FLY, "--out", _deep(tmp_path, 3807)]) == 0
+
+
+def test_an_endless_campaign_doc_is_refused_in_one_line(tmp_path):
+    from tests.support import limited_bopomdp
+
+    # --doc /dev/zero was read whole: memory filled (here, under a 4 GB cap: "out of
+    # memory", the cause unnamed).
+    done = limited_bopomdp(["faults", "--doc", "/dev/zero", "--seeds", "1", "--out",
+                            str(tmp_path / "c")], address_space=4 << 30)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "--doc /dev/zero: more than 16 MiB" in done.stderr
+    assert not (tmp_path / "c").exists()

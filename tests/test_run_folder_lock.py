@@ -6,6 +6,7 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -283,3 +284,35 @@ def test_a_lock_taken_on_a_removed_lock_file_is_taken_again_on_the_new_one(tmp_p
     finally:
         run_folder.release_all()
     assert folder.path == path and _lock_is_free(path / LOCK_FILE)
+
+
+def test_an_atomic_write_through_a_symlink_replaces_its_target_and_keeps_the_link(tmp_path):
+    from flight.output.durable import write_atomic
+
+    real = tmp_path / "real.png"
+    real.write_text("old")
+    link = tmp_path / "latest.png"
+    link.symlink_to(real)
+    write_atomic(link, "new")  # the rename replaced the link itself with a regular file
+    assert link.is_symlink() and real.read_text() == "new"
+
+
+def test_an_atomic_write_into_a_fifo_writes_into_it(tmp_path):
+    # `--screenshot /dev/stdout` (a pipe), a FIFO: the rename replaced the node with a
+    # regular file (as root, /dev/stdout or /dev/null for every program on the machine).
+    import threading
+
+    from flight.output.durable import write_atomic
+
+    fifo = tmp_path / "shot.png"
+    os.mkfifo(fifo)
+    link = tmp_path / "stdout"
+    link.symlink_to(fifo)  # as /dev/stdout is a link to the descriptor
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    write_atomic(link, b"png bytes")
+    reader.join(timeout=60)  # a guard: a replaced FIFO's reader waits for ever (daemon)
+    assert got == [b"png bytes"]
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode) and link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.png", "stdout"]

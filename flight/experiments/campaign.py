@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flight.config import read_capped
 from flight.experiments.campaign_record import OutcomeLog
 from flight.experiments.executors import RunOptions, run_tasks
 from flight.links.failsafe import FailsafeError
@@ -279,6 +280,7 @@ def markdown(rows: list[dict], baseline_rmse: float) -> str:
 
 
 DOC_BEGIN, DOC_END = "<!-- campaign -->", "<!-- /campaign -->"
+MAX_DOC_BYTES = 16 << 20  # a markdown page (README.md: 130 kB)
 
 
 def doc_text(path: Path) -> str:
@@ -290,7 +292,14 @@ def doc_text(path: Path) -> str:
         raise ValueError(f"--doc {path}: not a file that can be written (its folder must "
                          f"exist)")
     try:
-        text = path.read_text() if path.exists() else f"# Fault campaign\n\n{begin}\n{end}\n"
+        if path.exists():  # capped: --doc /dev/zero read until memory ran out
+            data = read_capped(path, MAX_DOC_BYTES)
+            if data is None:
+                raise ValueError(f"--doc {path}: more than {MAX_DOC_BYTES >> 20} MiB: not a "
+                                 f"markdown page")
+            text = data.decode()
+        else:
+            text = f"# Fault campaign\n\n{begin}\n{end}\n"
     except (OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"--doc {path}: cannot read it: {exc}") from None
     if begin not in text or end not in text:

@@ -15,6 +15,7 @@ import errno
 import json
 import math
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -141,12 +142,23 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write a whole file via a temporary sibling and a rename (never half-written). The
     temporary is this process's own: two commands writing one file outside a run folder
     (`view --screenshot`, `faults --doc`) once shared it, and one renamed the other's half
-    file into place, or failed to find its own."""
+    file into place, or failed to find its own. A symlink's target is replaced, the link
+    kept; a device or a FIFO is written into (it cannot be replaced, and must not be)."""
     path = Path(path)
+    data = data.encode() if isinstance(data, str) else data
+    if _not_regular(path):
+        # A device, a FIFO (`--screenshot /dev/stdout`, `| ...`): written into, as asked.
+        # The rename replaced it with a regular file: as root, /dev/stdout or /dev/null
+        # for every program on the machine.
+        with path.open("wb") as fh:
+            fh.write(data)
+        return
+    if path.is_symlink():  # the link's target is the file meant, the link stays a link
+        path = Path(os.path.realpath(path))
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with tmp.open("wb") as fh:
-            fh.write(data.encode() if isinstance(data, str) else data)
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
     except OSError as exc:  # a full disk, say: leave no half-written temporary behind
@@ -161,6 +173,16 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
         tmp.unlink(missing_ok=True)
         raise OSError(exc.errno, exc.strerror, str(path)) from None
     remove_stale_temporaries(path)
+
+
+def _not_regular(path: Path) -> bool:
+    """Whether `path` exists and is neither a regular file nor a folder (a device, a FIFO,
+    a socket)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
 
 
 def remove_stale_temporaries(path: Path) -> None:
