@@ -541,3 +541,22 @@ def test_an_endless_campaign_doc_is_refused_in_one_line(tmp_path):
     assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
     assert "--doc /dev/zero: more than 16 MiB" in done.stderr
     assert not (tmp_path / "c").exists()
+
+
+def test_too_few_open_files_is_named_with_the_way_out(tmp_path):
+    import resource
+    import subprocess
+    import sys
+
+    from tests.support import ROOT
+
+    def few_files() -> None:  # in the child: 16 descriptors (the pool's pipes need more)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (16, 16))
+
+    done = subprocess.run([sys.executable, "-m", "flight.cli", "experiment", "--trials", "1",
+                           "--steps", "2", "--workers", "2", "--quiet", "--out",
+                           str(tmp_path / "e")], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300, preexec_fn=few_files)
+    # Was "bopomdp: error: [Errno 24] Too many open files".
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "Too many open files (EMFILE); raise the open-files limit (ulimit -n)" in done.stderr

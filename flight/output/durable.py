@@ -61,9 +61,14 @@ def os_error_text(exc: OSError) -> str:
 def os_error_line(exc: OSError) -> str:
     """An OSError in words for a one-line refusal: "PATH is a folder, not a file" where a
     folder stands in a file's place (EISDIR), "PATH: the OS's words" where the OS names
-    the file, else its own text (not Python's "[Errno 21] Is a directory: 'a' -> 'b'")."""
-    if exc.strerror is None or exc.filename is None:
+    the file, else the OS's words and the errno's name (not Python's "[Errno 21] Is a
+    directory: 'a' -> 'b'", "[Errno 24] Too many open files")."""
+    if exc.strerror is None:
         return str(exc)
+    if exc.filename is None:  # "[Errno 24] Too many open files": words, errno, the way out
+        hint = ("; raise the open-files limit (ulimit -n)"
+                if exc.errno in (errno.EMFILE, errno.ENFILE) else "")
+        return f"{os_error_text(exc)}{hint}"
     if exc.errno == errno.EISDIR:  # a rename onto a folder names the folder second
         return f"{exc.filename2 or exc.filename} is a folder, not a file"
     names = exc.filename if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
