@@ -214,8 +214,9 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int,
 
     The group's SIGKILL takes multiprocessing's resource tracker too, which would have
     unlinked the pool's named semaphores: they stayed in /dev/shm (189 files after some
-    suites). So the semaphores the group's processes had mapped just before the kill are
-    removed after it, those alone (other programs' are not touched); returns them."""
+    suites). So the group is stopped (SIGSTOP: at once, as the kill would) and the
+    semaphores its processes have mapped read before the kill, and removed after it, those
+    alone (other programs' are not touched); returns them."""
     proc = subprocess.Popen([sys.executable, "-m", "flight.cli", *argv], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
@@ -223,7 +224,8 @@ def sigkill_when_logged(argv: list[str], log: Path, rows: int,
         while count(log) < rows:
             assert proc.poll() is None, proc.stderr.read().decode()
             time.sleep(0.005)
-        semaphores = mapped_semaphores({proc.pid} | descendants(proc.pid))
+        os.killpg(proc.pid, signal.SIGSTOP)  # frozen at the event, as the kill would
+        semaphores = mapped_semaphores({proc.pid} | descendants(proc.pid))  # (slow: /proc)
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
         for path in semaphores:
