@@ -25,16 +25,17 @@ PRIVATE_ALLOWED = {("os", "_exit"), ("pool", "_executor_manager_thread")}
 LAYERS = {"planner": set(), "vehicle": {"planner"}, "twin": {"planner", "vehicle"},
           "flight": {"planner", "vehicle", "twin"}}
 # Within flight: who may import whom (links are the bottom; cli the top).
-# config, limits, exits, lifeline, reaper and interrupt are the base layer: they import no
-# other part of flight but each other, and every part may use them (BASE is added to each
-# below).
-BASE = {"config", "limits", "exits", "lifeline", "reaper", "interrupt"}
+# config, limits, exits, lifeline, reaper, interrupt and environment are the base layer:
+# they import no other part of flight but each other, and every part may use them (BASE is
+# added to each below).
+BASE = {"config", "limits", "exits", "lifeline", "reaper", "interrupt", "environment"}
 FLIGHT_LAYERS = {name: deps | BASE for name, deps in {
     "config": set(),
     "limits": set(),
     "lifeline": set(),
     "reaper": set(),
     "interrupt": set(),
+    "environment": set(),
     "exits": set(),
     "links": {"links"},
     "output": {"output"},
