@@ -19,11 +19,21 @@ from collections.abc import Sequence
 from importlib import metadata
 from typing import NoReturn
 
-from flight.exits import EXIT_INTERRUPTED, EXIT_USAGE
-from flight.interrupt import INTERRUPTED, quiet_interrupt
+from flight.output.console import open_closed_standard_streams
+
+open_closed_standard_streams()  # before any file is opened: none may take their numbers
+
+from flight.exits import EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE  # noqa: E402
+from flight.interrupt import (  # noqa: E402
+    INTERRUPTED,
+    as_stop_signal,
+    quiet_interrupt,
+    stop_signals_interrupt,
+)
 
 with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their traceback
     from flight.config import ConfigError
+    from flight.environment import check_mujoco_gl, check_working_directory
     from flight.experiments.config import (
         BEHAVIOUR_DEFAULTS,
         DEFAULT_PLANNERS,
@@ -36,7 +46,8 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
     from flight.links.protocol import LinkError
     from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
     from flight.mission.config import MissionConfig as M
-    from flight.output.durable import os_error_line
+    from flight.output.console import guarded_streams, lost
+    from flight.output.durable import os_error_line, os_error_text
     from flight.output.recorder import MODES
     from flight.output.run_folder import release_all
     from planner.hyper import MEAN_MODELS
@@ -49,6 +60,7 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
 
 PROG = "bopomdp"
 COMMANDS = ("fly", "experiment", "sitl", "faults", "view")
+MUJOCO_COMMANDS = ("fly", "experiment", "sitl", "faults")  # those that may load the twin
 TERRAINS = ", ".join(GENERATORS)
 LIMITS_HELP = (f"Limits (flight.limits; past one, a one-line refusal before anything is "
                f"allocated): {describe_limits()}.")
@@ -374,6 +386,9 @@ def _dispatch(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     if args.command is None:
         raise UsageError(f"a command is required: one of {', '.join(COMMANDS)} (bopomdp "
                          f"--help, bopomdp COMMAND --help)")
+    check_working_directory()
+    if args.command in MUJOCO_COMMANDS:
+        check_mujoco_gl()
     for flag in ("out", "resume"):  # "" is the working directory to Path: never meant
         if getattr(args, flag, None) == "":
             raise UsageError(f"--{flag} must name a folder, got ''")
@@ -403,10 +418,27 @@ def _dispatch(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run `bopomdp`; returns the exit status (0, or 2 on bad input)."""
+    """Run `bopomdp`; returns the exit status (0, or 2 on bad input). Its stdout or stderr
+    refusing lines (a reader gone, a full device) drops them, never the run
+    (flight.output.console); a device that refused them turns status 0 into 1, said on
+    stderr when stderr is not the one."""
+    with guarded_streams():
+        status = _main(argv)
+        gone = lost()
+        if not gone or status != 0:
+            return status
+        if sys.stderr not in gone:
+            print(f"{PROG}: error: {gone[0].name} refused its lines "
+                  f"({os_error_text(gone[0].error)}): they were dropped; the run's files "
+                  f"are whole", file=sys.stderr)
+        return EXIT_PARTIAL
+
+
+def _main(argv: Sequence[str] | None) -> int:
     debug = os.environ.get("BOPOMDP_DEBUG") == "1"
     try:
-        return _dispatch(build_parser().parse_args(argv), argv)
+        with stop_signals_interrupt():
+            return _dispatch(build_parser().parse_args(argv), argv)
     except (ValueError, OSError, LinkError) as exc:  # ConfigError, TerrainError, ...
         if debug:
             raise
@@ -420,9 +452,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: out of memory (a terrain, an area or a flight too large for "
               f"this machine)", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(INTERRUPTED, file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:
+        stop = as_stop_signal(exc)  # SIGTERM, SIGHUP: as a Ctrl-C (flight.interrupt)
+        print(INTERRUPTED if stop is None else stop.line, file=sys.stderr)
+        return EXIT_INTERRUPTED if stop is None else stop.status
     finally:
         release_all()  # the run folders' writer locks end with the command
 

@@ -363,6 +363,38 @@ def test_a_magnitude_past_its_limit_is_one_line(tmp_path, capsys, line):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize(("line", "says"), [
+    # Each flew, exit 0, before: widening capped only by the iterations, a refit never
+    # coming, five identical straight splines, a seed JSON readers cannot hold exactly.
+    ("widen_k = 1e308", "at most 61 (the acquisition grid's points"),
+    ("refit_every = 1e18", "at most 8,192 (flight.limits)"),
+    ("discrete_turn_deg = 1e-300", "from 1 to 150 (flight.limits)"),
+    ("max_turn_deg = 0.5", "from 1 to 150 (flight.limits)"),
+    ("seed = 1e30", "at most 9,007,199,254,740,991 (flight.limits)"),
+    ("seed = 9007199254740992", "at most 9,007,199,254,740,991 (flight.limits)"),
+])
+def test_an_absurd_planner_or_seed_value_is_one_line(tmp_path, capsys, line, says):
+    (tmp_path / "m.toml").write_text(line + "\n")
+    err = _refused(capsys, [*FLY, "--config", str(tmp_path / "m.toml"),
+                            "--out", str(tmp_path / "o")])
+    assert line.split()[0] in err and says in err, err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv", [["experiment", "--seed", "9007199254740992"],
+                                  ["sitl", "--duration", "1", "--seed", "9007199254740992"]])
+def test_a_seed_past_what_json_holds_is_refused_everywhere(tmp_path, capsys, argv):
+    assert "at most 9,007,199,254,740,991" in _refused(capsys, [*argv, "--out",
+                                                                str(tmp_path / "o")]
+                                                        if argv[0] != "sitl" else argv)
+
+
+def test_the_largest_planner_values_and_seed_still_fly(tmp_path, capsys):
+    (tmp_path / "m.toml").write_text("widen_k = 61\nrefit_every = 8192\nmax_turn_deg = 1\n"
+                                     "seed = 9007199254740991\n")
+    assert main([*FLY, "--config", str(tmp_path / "m.toml"), "--out", str(tmp_path / "o")]) == 0
+
+
 def test_terrain_heights_past_their_limit_are_one_line(tmp_path, capsys):
     path = tmp_path / "deep.npy"
     np.save(path, np.full((5, 5), -1e308))  # a flat map: every check before the GP passed
@@ -426,6 +458,20 @@ def test_a_sitl_port_in_use_or_a_bad_host_is_named(capsys):
     assert "cannot listen on udp no-such-host.invalid" in err
 
 
+def test_a_fly_link_port_in_use_is_named_in_words(tmp_path, capsys):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        err = _refused(capsys, [*FLY[:1], "--link", f"udpin:127.0.0.1:{port}", "--steps", "1",
+                                "--link-timeout", "5", "--quiet", "--rerun", "off",
+                                "--out", str(tmp_path / "o")])
+    # Was "cannot open udpin:...: [Errno 98] Address already in use".
+    assert f"cannot open udpin:127.0.0.1:{port}: Address already in use" in err, err
+    assert "Errno" not in err and not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("doc", ["{tmp}/no/such/folder/faults.md", "{tmp}/plain.md"])
 def test_a_bad_campaign_doc_is_refused_before_any_flight(tmp_path, capsys, doc):
     # Refused only after every flight of the campaign, when the table was written into it.
@@ -460,3 +506,57 @@ def test_an_endless_file_is_refused_not_read_for_ever(tmp_path, capsys, argv):
     # the fix, for that reason: a 20 s probe grew without end).
     assert "more than" in _refused(capsys, [*argv, "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+def _deep(tmp_path, length: int) -> str:
+    """A path under tmp_path of `length` bytes, in 200-byte folder names (NAME_MAX: 255)."""
+    path = str(tmp_path / "deep")
+    while len(path) + 201 < length:
+        path += "/" + "d" * 200
+    return path + "/" + "e" * (length - len(path) - 1)
+
+
+@pytest.mark.parametrize("command", [FLY, ["experiment", "--trials", "1", "--steps", "1",
+                                           "--quiet"], ["faults", "--seeds", "1"]])
+def test_an_output_folder_too_deep_for_its_files_is_refused_before_it_is_made(
+        tmp_path, capsys, command):
+    # A 4,080-byte --out was made (its parents too), then the flight refused at its first
+    # log ("observations.csv: File name too long") and left the folder and its .lock.
+    err = _refused(capsys, [*command, "--out", _deep(tmp_path, 4080)])
+    assert "(PATH_MAX)" in err and "at most 3,807 bytes" in err, err
+    assert not (tmp_path / "deep").exists()
+
+
+def test_an_output_folder_within_the_room_flies(tmp_path):
+    assert main([*FLY, "--out", _deep(tmp_path, 3807)]) == 0
+
+
+def test_an_endless_campaign_doc_is_refused_in_one_line(tmp_path):
+    from tests.support import limited_bopomdp
+
+    # --doc /dev/zero was read whole: memory filled (here, under a 4 GB cap: "out of
+    # memory", the cause unnamed).
+    done = limited_bopomdp(["faults", "--doc", "/dev/zero", "--seeds", "1", "--out",
+                            str(tmp_path / "c")], address_space=4 << 30)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "--doc /dev/zero: more than 16 MiB" in done.stderr
+    assert not (tmp_path / "c").exists()
+
+
+def test_too_few_open_files_is_named_with_the_way_out(tmp_path):
+    import resource
+    import subprocess
+    import sys
+
+    from tests.support import ROOT
+
+    def few_files() -> None:  # in the child: 16 descriptors (the pool's pipes need more)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (16, 16))
+
+    done = subprocess.run([sys.executable, "-m", "flight.cli", "experiment", "--trials", "1",
+                           "--steps", "2", "--workers", "2", "--quiet", "--out",
+                           str(tmp_path / "e")], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300, preexec_fn=few_files)
+    # Was "bopomdp: error: [Errno 24] Too many open files".
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "Too many open files (EMFILE); raise the open-files limit (ulimit -n)" in done.stderr

@@ -6,6 +6,7 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -165,6 +166,54 @@ def test_two_processes_writing_one_file_atomically_both_succeed_whole(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["shared.md"]  # no temporary left
 
 
+# write_atomic killed (SIGKILL) inside it, its temporary written and fsynced, not renamed.
+KILLED_WHILE_WRITING = """
+import os, signal, sys
+from flight.output import durable
+real = os.fsync
+def fsync(fd):
+    real(fd)
+    os.kill(os.getpid(), signal.SIGKILL)
+os.fsync = fsync
+durable.write_atomic(sys.argv[1], "half")
+"""
+# A live writer of the same file, in the middle of its write (its temporary there), until
+# its stdin closes.
+WRITING = """
+import os, sys
+from pathlib import Path
+target = Path(sys.argv[1])
+(target.parent / f".{target.name}.{os.getpid()}.tmp").write_text("busy")
+print("writing", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_a_killed_writers_temporary_goes_at_the_next_write_a_live_ones_stays(tmp_path):
+    # The temporary a SIGKILL inside write_atomic left stayed for ever (.summary.json.PID.tmp
+    # beside every resumed summary.json).
+    from flight.output.durable import write_atomic
+    from tests.support import ROOT
+
+    target = tmp_path / "summary.json"
+    killed = subprocess.run([sys.executable, "-c", KILLED_WHILE_WRITING, str(target)],
+                            cwd=ROOT, capture_output=True, text=True)
+    assert killed.returncode == -9, killed.stderr
+    stale = [p.name for p in tmp_path.iterdir()]
+    assert len(stale) == 1 and stale[0].startswith(".summary.json.") and not target.exists()
+    live = subprocess.Popen([sys.executable, "-c", WRITING, str(target)], cwd=ROOT,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert live.stdout.readline() == "writing\n"
+        (tmp_path / ".other.json.1.tmp").write_text("")  # another file's: not this one's
+        write_atomic(target, "whole")
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            [".other.json.1.tmp", f".summary.json.{live.pid}.tmp", "summary.json"])
+        assert target.read_text() == "whole"
+    finally:
+        live.communicate("")
+
+
 def _lock_is_free(lock_path: Path) -> bool:
     """Whether another open of `lock_path` could take its lock now (flock locks belong to
     an open file, so a second open in this process contends as another process would)."""
@@ -235,3 +284,35 @@ def test_a_lock_taken_on_a_removed_lock_file_is_taken_again_on_the_new_one(tmp_p
     finally:
         run_folder.release_all()
     assert folder.path == path and _lock_is_free(path / LOCK_FILE)
+
+
+def test_an_atomic_write_through_a_symlink_replaces_its_target_and_keeps_the_link(tmp_path):
+    from flight.output.durable import write_atomic
+
+    real = tmp_path / "real.png"
+    real.write_text("old")
+    link = tmp_path / "latest.png"
+    link.symlink_to(real)
+    write_atomic(link, "new")  # the rename replaced the link itself with a regular file
+    assert link.is_symlink() and real.read_text() == "new"
+
+
+def test_an_atomic_write_into_a_fifo_writes_into_it(tmp_path):
+    # `--screenshot /dev/stdout` (a pipe), a FIFO: the rename replaced the node with a
+    # regular file (as root, /dev/stdout or /dev/null for every program on the machine).
+    import threading
+
+    from flight.output.durable import write_atomic
+
+    fifo = tmp_path / "shot.png"
+    os.mkfifo(fifo)
+    link = tmp_path / "stdout"
+    link.symlink_to(fifo)  # as /dev/stdout is a link to the descriptor
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    write_atomic(link, b"png bytes")
+    reader.join(timeout=60)  # a guard: a replaced FIFO's reader waits for ever (daemon)
+    assert got == [b"png bytes"]
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode) and link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.png", "stdout"]

@@ -55,7 +55,9 @@ def test_sigkilled_driver_resumes_to_the_uninterrupted_files(tmp_path):
                                                  "--out", str(killed)],
                            killed / RESULTS_FILE, 3, count=json_lines)
         assert main([*KILL_ARGS, "--workers", "2", "--quiet", "--out", str(reference)]) == 0
-        kill.result()
+        semaphores = kill.result()
+    # The pool's queue locks, which the killed resource tracker left in /dev/shm: removed.
+    assert semaphores and not any(path.exists() for path in semaphores), semaphores
     done_before = len(_records(killed))
     assert 3 <= done_before < KILL_TOTAL
     assert not (killed / "summary.json").exists()

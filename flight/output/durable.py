@@ -4,7 +4,8 @@ Logs are appended a whole record at a time, fsynced before the write returns (`A
 a kill leaves whole rows of every finished write, at worst a torn last line the reader
 drops; a full disk leaves whole rows only (the refused record is cut back). Finished files
 are written to a temporary sibling and renamed over the target (`write_atomic`): a reader
-sees the old file or the new one, never a mix, and a full disk leaves the old one.
+sees the old file or the new one, never a mix, and a full disk leaves the old one; the
+temporaries a killed writer left are removed by the next write of the file.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import errno
 import json
 import math
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -59,9 +61,14 @@ def os_error_text(exc: OSError) -> str:
 def os_error_line(exc: OSError) -> str:
     """An OSError in words for a one-line refusal: "PATH is a folder, not a file" where a
     folder stands in a file's place (EISDIR), "PATH: the OS's words" where the OS names
-    the file, else its own text (not Python's "[Errno 21] Is a directory: 'a' -> 'b'")."""
-    if exc.strerror is None or exc.filename is None:
+    the file, else the OS's words and the errno's name (not Python's "[Errno 21] Is a
+    directory: 'a' -> 'b'", "[Errno 24] Too many open files")."""
+    if exc.strerror is None:
         return str(exc)
+    if exc.filename is None:  # "[Errno 24] Too many open files": words, errno, the way out
+        hint = ("; raise the open-files limit (ulimit -n)"
+                if exc.errno in (errno.EMFILE, errno.ENFILE) else "")
+        return f"{os_error_text(exc)}{hint}"
     if exc.errno == errno.EISDIR:  # a rename onto a folder names the folder second
         return f"{exc.filename2 or exc.filename} is a folder, not a file"
     names = exc.filename if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
@@ -140,12 +147,23 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write a whole file via a temporary sibling and a rename (never half-written). The
     temporary is this process's own: two commands writing one file outside a run folder
     (`view --screenshot`, `faults --doc`) once shared it, and one renamed the other's half
-    file into place, or failed to find its own."""
+    file into place, or failed to find its own. A symlink's target is replaced, the link
+    kept; a device or a FIFO is written into (it cannot be replaced, and must not be)."""
     path = Path(path)
+    data = data.encode() if isinstance(data, str) else data
+    if _not_regular(path):
+        # A device, a FIFO (`--screenshot /dev/stdout`, `| ...`): written into, as asked.
+        # The rename replaced it with a regular file: as root, /dev/stdout or /dev/null
+        # for every program on the machine.
+        with path.open("wb") as fh:
+            fh.write(data)
+        return
+    if path.is_symlink():  # the link's target is the file meant, the link stays a link
+        path = Path(os.path.realpath(path))
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with tmp.open("wb") as fh:
-            fh.write(data.encode() if isinstance(data, str) else data)
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
     except OSError as exc:  # a full disk, say: leave no half-written temporary behind
@@ -159,6 +177,43 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     except OSError as exc:  # a folder in the file's place, say: the temporary goes too
         tmp.unlink(missing_ok=True)
         raise OSError(exc.errno, exc.strerror, str(path)) from None
+    remove_stale_temporaries(path)
+
+
+def _not_regular(path: Path) -> bool:
+    """Whether `path` exists and is neither a regular file nor a folder (a device, a FIFO,
+    a socket)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def remove_stale_temporaries(path: Path) -> None:
+    """Remove the `.NAME.PID.tmp` siblings of `path` whose process is gone: a command
+    killed inside write_atomic (SIGKILL, a power cut) left its temporary, and nothing else
+    ever would remove it. A pid that lives (or whose process is another user's) is kept:
+    it may be writing now. (Pids are this machine's: a folder two machines write at once
+    over a network filesystem is outside what the run-folder lock promises anyway.)"""
+    prefix = f".{path.name}."
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(path.parent):
+            pid = entry.name[len(prefix):-len(".tmp")]
+            if (entry.name.startswith(prefix) and entry.name.endswith(".tmp")
+                    and pid.isdigit() and not _alive(int(pid))):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: another user's process
+        return True
+    return True
 
 
 def jsonable(value: Any) -> Any:
