@@ -14,6 +14,10 @@ raises `Terminated`, a KeyboardInterrupt, from them, so every Ctrl-C path (hold 
 vehicle, close the logs, say how to resume) runs for them too. A signal already ignored
 when the command starts (`nohup` ignores SIGHUP) stays ignored, and only the first one
 raises: the clean-up it starts is not cut short by a second.
+
+`deferred()` holds all three back while a child process is being started: raised inside
+`subprocess.Popen`, they lost the handle of a child already running, which then outlived
+the command (`view --screenshot`'s browser, SIGTERMed as it started, in 4 of 7 tries).
 """
 
 from __future__ import annotations
@@ -73,6 +77,46 @@ def stop_signals_interrupt() -> Iterator[None]:
         _ACTIVE.pop()
         for signum, old in saved.items():
             signal.signal(signum, old if old is not None else signal.SIG_DFL)
+
+
+DEFERRABLE = (signal.SIGINT, *STOP_SIGNALS)
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[None]:
+    """In the block, Ctrl-C, SIGTERM and SIGHUP are recorded, not acted on; at its end the
+    handlers are as they were and the first one recorded is handed to its own (Ctrl-C's
+    KeyboardInterrupt, stop_signals_interrupt's Terminated, or the default action). Start a
+    child inside it and assign its handle there, inside the `try` whose `finally` stops it:
+    the signal then comes where the child can be stopped.
+
+    Swapping the handlers, unlike blocking the signals (flight.lifeline.sigint_ignored),
+    also holds back a signal that reaches another thread: Python runs its handler in the
+    main thread whichever thread the kernel chose. Ignored signals stay ignored; main
+    thread only (elsewhere the block does nothing: handlers cannot be set there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+
+    def record(signum, _frame) -> None:
+        received.append(signum)
+
+    saved = {}
+    for signum in DEFERRABLE:
+        if signal.getsignal(signum) is not signal.SIG_IGN:
+            saved[signum] = signal.signal(signum, record)
+    try:
+        yield
+    finally:
+        for signum, old in saved.items():
+            signal.signal(signum, old if old is not None else signal.SIG_DFL)
+    if received:
+        signum, old = received[0], saved[received[0]]
+        if callable(old):
+            old(signum, None)
+        else:  # SIG_DFL (or a handler set outside Python): what the signal would have done
+            signal.raise_signal(signum)
 
 
 _ACTIVE: list = []  # (handler, its signals) of the stop_signals_interrupt blocks open

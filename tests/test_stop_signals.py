@@ -8,7 +8,9 @@ right after its N-th record reached a log (flight.output.durable.AppendLog)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -168,3 +170,47 @@ def test_a_stop_signal_a_library_turned_into_a_plain_keyboardinterrupt_is_still_
         with stop_signals_interrupt():
             raise KeyboardInterrupt  # a Ctrl-C, the next command in this process
     assert as_stop_signal(info.value) is None
+
+
+def test_deferred_holds_each_signal_until_the_block_ends():
+    from flight.interrupt import Terminated, deferred, stop_signals_interrupt
+
+    for sig, raised in ((signal.SIGTERM, Terminated), (signal.SIGHUP, Terminated),
+                        (signal.SIGINT, KeyboardInterrupt)):
+        reached = []
+        with stop_signals_interrupt(), pytest.raises(raised):
+            with deferred():
+                os.kill(os.getpid(), sig)
+                time.sleep(0.01)  # the handler runs at the next bytecode: long since due
+                reached.append(sig)  # ...and did not raise inside the block
+        assert reached == [sig]
+        assert signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN  # handlers restored
+
+
+def test_a_signal_while_the_viewer_server_starts_leaves_no_server(monkeypatch):
+    """A SIGTERM in the window inside subprocess.Popen, after the child runs and before
+    its handle returns, raised there and left rerun's web-viewer server running (as it
+    left Chromium, SIGTERMed as `view --screenshot` started it)."""
+    from flight.interrupt import Terminated, stop_signals_interrupt
+    from flight.output import web_viewer
+
+    real, started = subprocess.Popen, []
+
+    def popen_then_signalled(*args, **kwargs):
+        proc = real(*args, **kwargs)
+        started.append(proc.pid)
+        os.kill(os.getpid(), signal.SIGTERM)  # the child runs; its handle not yet returned
+        time.sleep(0.01)
+        return proc
+
+    monkeypatch.setattr(web_viewer.subprocess, "Popen", popen_then_signalled)
+    try:
+        with stop_signals_interrupt(), pytest.raises(Terminated):
+            with web_viewer.served([]):  # nothing to serve: it serves until stopped
+                pytest.fail("served while a SIGTERM was due")
+        assert len(started) == 1
+        _no_child_left(set(started))  # stopped by served's own clean-up
+    finally:  # (a server the old code left: not left for the rest of the suite)
+        for pid in started:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(pid, signal.SIGKILL)

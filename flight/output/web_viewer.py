@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flight.interrupt import deferred
 from flight.output.durable import can_write_file, write_atomic
 from flight.output.recorder import viewer_executable
 
@@ -137,16 +138,17 @@ def served(paths: list[Path], pids: list[int] | None = None) -> Iterator[str]:
     env.update(BROWSER="true", RERUN_ANALYTICS="false")
     with tempfile.TemporaryDirectory(prefix="bopomdp-viewer-") as tmp:
         log = Path(tmp) / "rerun.log"
-        with open(log, "wb") as fh:
-            proc = subprocess.Popen(
-                [str(rerun), "--web-viewer", "--renderer", "webgl", "--bind", "127.0.0.1",
-                 "--port", str(grpc), "--web-viewer-port", str(web), "--hide-welcome-screen",
-                 *map(str, paths)],
-                stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env,
-                start_new_session=True)
-        if pids is not None:
-            pids.append(proc.pid)
+        proc = None
         try:
+            with open(log, "wb") as fh, deferred():  # a signal meanwhile: after `proc =`
+                proc = subprocess.Popen(
+                    [str(rerun), "--web-viewer", "--renderer", "webgl", "--bind", "127.0.0.1",
+                     "--port", str(grpc), "--web-viewer-port", str(web),
+                     "--hide-welcome-screen", *map(str, paths)],
+                    stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                    start_new_session=True)
+                if pids is not None:
+                    pids.append(proc.pid)
             deadline = time.monotonic() + START_TIMEOUT_S
             while not (_listening(web) and _listening(grpc)):
                 if proc.poll() is not None:
@@ -158,7 +160,8 @@ def served(paths: list[Path], pids: list[int] | None = None) -> Iterator[str]:
             source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
             yield f"http://127.0.0.1:{web}/?url={source}&renderer=webgl"
         finally:
-            _stop(proc)
+            if proc is not None:
+                _stop(proc)
 
 
 def _devtools_port(profile: Path, proc: subprocess.Popen, deadline: float) -> int:
@@ -209,15 +212,17 @@ def photograph(url: str, out: Path, viewport: tuple[int, int] = VIEWPORT,
     sync_playwright, PlaywrightError, chromium = _browser()
     deadline = time.monotonic() + timeout_s
     with tempfile.TemporaryDirectory(prefix="bopomdp-chromium-") as profile:
-        proc = subprocess.Popen(
-            [str(chromium), *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
-             "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0",
-             f"--window-size={viewport[0]},{viewport[1]}", "about:blank"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            start_new_session=True)
-        if pids is not None:
-            pids.append(proc.pid)
+        proc = None
         try:
+            with deferred():  # a signal meanwhile comes after `proc =` (see served)
+                proc = subprocess.Popen(
+                    [str(chromium), *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                     "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0",
+                     f"--window-size={viewport[0]},{viewport[1]}", "about:blank"],
+                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL, start_new_session=True)
+                if pids is not None:
+                    pids.append(proc.pid)
             port = _devtools_port(Path(profile), proc, deadline)
             with sync_playwright() as pw:
                 browser = pw.chromium.connect_over_cdp(f"http://127.0.0.1:{port}")
@@ -231,7 +236,8 @@ def photograph(url: str, out: Path, viewport: tuple[int, int] = VIEWPORT,
                 finally:
                     browser.close()
         finally:
-            _stop(proc)
+            if proc is not None:
+                _stop(proc)
 
 
 def _wait_until_drawn(page, out: Path, deadline: float) -> np.ndarray:
