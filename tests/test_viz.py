@@ -365,3 +365,26 @@ def test_a_sparse_flight_records_a_sparse_copy(tmp_path):
     copies = _belief_copies(out / "flight.rrd")
     assert sorted(copies) == list(range(1, 7))
     assert {kind for kind, _ in copies.values()} == {"sparse"}
+
+
+def test_a_screenshot_streamed_to_stdout_is_not_followed_by_the_wrote_line(
+        kinematic_run, tmp_path, monkeypatch, capfdbinary):
+    """`view --screenshot /dev/stdout` wrote the PNG to stdout, then "wrote /dev/stdout"
+    after its end. The picture itself is stood in for (drawing it needs Chromium, about
+    a minute: tests/test_viewer_browser.py): what is checked is where the line goes."""
+    from flight.output import web_viewer
+
+    picture = b"\x89PNG\r\n\x1a\n-a-picture-"
+
+    def draw(paths, out):
+        with open(out, "wb") as fh:  # into the device, as write_atomic does for one
+            fh.write(picture)
+
+    monkeypatch.setattr(web_viewer, "screenshot", draw)
+    assert main(["view", str(kinematic_run), "--screenshot", "/dev/stdout"]) == 0
+    out, err = capfdbinary.readouterr()
+    assert out == picture and err == b"wrote /dev/stdout\n"
+    shot = tmp_path / "shot.png"  # a file of its own: the line on stdout, as every command's
+    assert main(["view", str(kinematic_run), "--screenshot", str(shot)]) == 0
+    out, err = capfdbinary.readouterr()
+    assert out == f"wrote {shot}\n".encode() and shot.read_bytes() == picture

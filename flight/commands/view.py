@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 from flight.config import ConfigError
@@ -21,6 +22,15 @@ def _entities(path: Path) -> dict[str, dict]:
         return read_entities(path)
     except Exception as exc:  # rerun's reader raises its own kinds on a damaged file
         raise ConfigError(f"cannot read recording {path}: {exc}") from None
+
+
+def _is_stdout(path: Path) -> bool:
+    """Whether `path` is the file or pipe this process's stdout (descriptor 1) writes to."""
+    try:
+        here, out = os.stat(path), os.fstat(1)
+    except OSError:
+        return False
+    return (here.st_dev, here.st_ino) == (out.st_dev, out.st_ino)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +55,10 @@ def run(args: argparse.Namespace) -> int:
         from flight.output.web_viewer import screenshot
 
         screenshot(paths, Path(args.screenshot))
-        print(f"wrote {args.screenshot}")
+        # Not into the picture: `--screenshot /dev/stdout` (or a path that is stdout's file)
+        # streams the PNG there, and a line after it would be trailing bytes past its end.
+        print(f"wrote {args.screenshot}",
+              file=sys.stderr if _is_stdout(Path(args.screenshot)) else sys.stdout)
         return 0
     names = " ".join(str(p) for p in paths)
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
