@@ -183,7 +183,9 @@ def test_signed_flight_works_and_unsigned_sender_is_ignored(tmp_path):
         t_signed_done = time.monotonic()
         # Then an unsigned GCS to the same (running, answering) vehicle: refused.
         link = None
-        with pytest.raises(LinkError):
+        # It hears the signed heartbeats, and its unsigned commands go unanswered: the line
+        # names signing as the cause.
+        with pytest.raises(LinkError, match=r"no COMMAND_ACK .* requires signed commands"):
             link = MavlinkLink(spec, (-5.0, 5.0, -5.0, 5.0), MavlinkConfig(link_timeout=1.5))
             link.start(Pose(0.0, 0.0, 0.0), 3.0)
         if link is not None:
@@ -203,7 +205,7 @@ def test_signed_link_ignores_an_unsigned_vehicle(tmp_path):
         link = None
         # It gives up after its own link_timeout (the message names it), not at a wall-clock
         # bound of this test's.
-        with pytest.raises(LinkError, match=r"no heartbeat from .* within 1\.5 s"):
+        with pytest.raises(LinkError, match=r"no heartbeat from .* within 1\.5 s \(signing: "):
             link = MavlinkLink(spec, (-5.0, 5.0, -5.0, 5.0), MavlinkConfig(link_timeout=1.5),
                                signing_key=key.read_bytes())
         assert link is None

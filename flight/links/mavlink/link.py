@@ -129,6 +129,12 @@ class MavlinkLink:
         self.events: list[tuple] = []
         self.link_state = "ok"
         self.stats: dict = {}
+        # A signing mismatch is silence on the wire (MAVLink 2 drops frames that fail the
+        # check): the timeouts' lines name it as a cause.
+        self._unheard = (" (signing: a vehicle that signs with another key, or does not "
+                         "sign, is not heard)" if signing_key is not None else
+                         " (a vehicle that requires signed commands ignores unsigned ones: "
+                         "--signing-key)")
         self.altitude = 0.0
         self._t_mission: float | None = None  # vehicle s at the end of start()
         self._low = LowHeightWatch(self.config.failsafe)  # the minimum-height failsafe
@@ -158,7 +164,8 @@ class MavlinkLink:
                     raise LinkError(f"the MAVLink worker for {spec} exited")
                 self.poll(0.1)
             self._wait(lambda: self.telemetry.autopilot is not None, c.link_timeout,
-                       f"no heartbeat from {spec} within {c.link_timeout:g} s")
+                       f"no heartbeat from {spec} within {c.link_timeout:g} s"
+                       f"{self._unheard if signing_key is not None else ''}")
         except BaseException:
             self.close()
             raise
@@ -251,7 +258,7 @@ class MavlinkLink:
                 return
             raise LinkError(f"vehicle refused command {command} (MAV_RESULT {ack['result']})")
         raise LinkError(f"no COMMAND_ACK for command {command} from {self.spec} within "
-                        f"{c.link_timeout:g} s")
+                        f"{c.link_timeout:g} s{self._unheard}")
 
     def send_stream(self, stream: Stream, start_at: float | None = None) -> float:
         """Make `stream` the worker's setpoint stream, started at vehicle time `start_at`
