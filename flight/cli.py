@@ -311,6 +311,9 @@ def _sitl_parser(sub) -> None:
                       help=f"testing: DISTANCE_SENSOR goes {', '.join(RANGE_FAULTS)} (under "
                            f"the minimum height above ground) S sim seconds after arming, "
                            f"or once the vehicle is D m from where it armed (e.g. low@1.5m)")
+    sitl.add_argument("--pilot-takeover", type=float, default=None, metavar="D",
+                      help="testing: a pilot takes over (an RC switch to POSCTL, ArduPilot "
+                           "LOITER) once the vehicle is D m from where it armed")
 
 
 def _faults_parser(sub) -> None:

@@ -163,6 +163,36 @@ def test_distance_sensor_fault_is_rejected_and_counted(tmp_path, fault, reason):
         assert max(away) < 1.5 + 0.25
 
 
+@pytest.mark.parametrize("autopilot, pilot_mode", [("px4", "POSCTL"), ("ardupilot", "LOITER")])
+def test_a_pilots_takeover_stops_the_mission_and_leaves_the_vehicle_to_the_pilot(
+        tmp_path, capsys, autopilot, pilot_mode):
+    # The pilot flips the RC mode switch once the vehicle is 1.5 m from where it armed (in
+    # the second or third action: see the range-fault test). The mission must stop and send
+    # nothing more: no setpoint, no hold of its own, no NAV_LAND (which would take the
+    # vehicle back from the pilot), whatever its failsafes would do otherwise.
+    with _sitl(tmp_path, "--pilot-takeover", "1.5", "--autopilot", autopilot) as (link,
+                                                                                 stats_path):
+        rc, summary = _fly(tmp_path, link, 40)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == EXIT_SAFE_STOP
+    assert summary["status"] == "mode_changed", summary["stop_reason"]
+    assert 0 < summary["steps_flown"] < 40
+    # Named as the autopilot names its modes (pymavlink's tables, not ours).
+    flown = "OFFBOARD" if autopilot == "px4" else "GUIDED"
+    assert f"left {flown} for {pilot_mode}" in summary["stop_reason"]
+    assert len(err) == 1 and "failsafe mode_changed" in err[0] and "; landed" not in err[0]
+    s = json.loads(stats_path.read_text())
+    t_takeover = s["takeover_wall"]
+    assert t_takeover is not None
+    assert not [c for c in s["command_log"] if c[1] == 21]  # no MAV_CMD_NAV_LAND, ever
+    assert not [c for c in s["command_log"] if c[0] > t_takeover]  # no command at all
+    # The setpoints stop once the mission has seen the new mode: its next heartbeat (1 Hz
+    # wall) and its worker's next queue read, within LATE_S on a loaded machine.
+    sp = np.array(s["setpoint_log"])
+    assert sp[:, 0].max() - t_takeover < HB_PERIOD_S + LATE_S
+    assert not np.any(sp[sp[:, 0] > t_takeover, 4])  # none flown: the pilot's mode ignores them
+
+
 def test_a_range_fault_starts_at_its_time_or_its_distance_and_stays():
     timed = LinkFaults(range_fault="low", range_fault_start=6.0)
     assert timed.range_fault_at(100.0, None) is None  # not armed: no clock yet

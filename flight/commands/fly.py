@@ -73,7 +73,8 @@ FLY_FILES = (OBSERVATIONS_FILE, STEPS_FILE, RUN_INFO, SUMMARY, RECONSTRUCTION, B
              RECORDING, RESUMED_RECORDING, "flight-resume-*.rrd")
 LINK_KINDS = ("kinematic", "twin")  # besides MAVLink addresses
 DEFAULT_LINK = "twin"
-FAILSAFE_STATUSES = ("link_lost", "low_altitude", "geofence_breach", "disk_full")
+FAILSAFE_STATUSES = ("link_lost", "low_altitude", "geofence_breach", "mode_changed",
+                     "disk_full")
 DEFAULT_LINK_TIMEOUT_S = 10.0
 
 
@@ -446,7 +447,9 @@ def _exit_status(result: MissionResult, out: Path, refused: dict[str, str],
         when = disk_words(refused_errno(cause))[1]
         resume = (f"; resume with --resume {out} {when}"
                   if result.status == "disk_full" or refused else "")
-        landed = "" if cause.endswith("landed") else "; landed"  # link_lost says it already
+        # link_lost says it already; mode_changed's vehicle is not ours to land
+        landed = "" if cause.endswith("landed") or result.status == "mode_changed" else \
+            "; landed"
         print(f"bopomdp: error: {cause}{landed}; {_kept(out, refused)}{recording}{resume}",
               file=sys.stderr)
         return EXIT_SAFE_STOP

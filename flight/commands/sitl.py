@@ -42,8 +42,11 @@ def link_faults(args: argparse.Namespace) -> LinkFaults:
             raise ConfigError(f"--range-fault must be one of {', '.join(RANGE_FAULTS)}, got "
                               f"{kind!r}")
         start, after_m = (0.0, value) if metres else (value, None)
+    takeover = args.pilot_takeover
+    if takeover is not None and not (math.isfinite(takeover) and takeover >= 0):
+        raise ConfigError(f"--pilot-takeover must be a distance >= 0 m, got {takeover}")
     return LinkFaults(heartbeat_stop_s=stop, range_fault=kind, range_fault_start=start,
-                      range_fault_after_m=after_m)
+                      range_fault_after_m=after_m, takeover_after_m=takeover)
 
 
 def run(args: argparse.Namespace, signing_key: bytes | None) -> int:

@@ -57,6 +57,16 @@ class LowAltitude(FailsafeError):
     status = "low_altitude"
 
 
+class ModeChanged(FailsafeError):
+    """The vehicle left the mode the mission flies it in (OFFBOARD, GUIDED) during the
+    mission: a pilot took over with the RC mode switch, or the autopilot's own failsafe
+    did. The link stops its setpoints and commands nothing more, not even the hold and the
+    landing the other failsafes end with: the vehicle is whoever took it's (a NAV_LAND
+    would take it back from the pilot)."""
+
+    status = "mode_changed"
+
+
 @dataclass(frozen=True)
 class FailsafeConfig:
     """Failsafe limits.

@@ -117,7 +117,7 @@ class MissionResult:
     belief: the final GP.
     status: "completed"; "failed_safe" when the pose stayed unusable past the defence's
         max_hold (the caller lands); "time_limit" (the guard); or a failsafe's kind
-        ("link_lost", "low_altitude", "geofence_breach").
+        ("link_lost", "low_altitude", "geofence_breach", "mode_changed").
     rejected: readings the defence kept out of the belief, by reason, over the whole log
         (a resumed flight's logged steps included).
     reason: why the mission stopped early, one line ("" when it completed).

@@ -34,7 +34,8 @@ class Autopilot:
     hold_mode: the modes the commander enters for those tasks (a take-off in ArduPilot
     stays in GUIDED); offboard_needs_stream: OFFBOARD is refused without fresh setpoints and
     has the loss failsafe (PX4); takeoff_relative: NAV_TAKEOFF param7 is above home
-    (ArduPilot), not AMSL (PX4)."""
+    (ArduPilot), not AMSL (PX4); pilot_mode: the mode a pilot's RC switch takes it to, to
+    fly it by hand (position hold on centred sticks: PX4's POSCTL, ArduCopter's LOITER)."""
 
     name: str
     mav_autopilot: int
@@ -46,6 +47,7 @@ class Autopilot:
     hold_mode: str
     offboard_needs_stream: bool
     takeoff_relative: bool
+    pilot_mode: str
 
     def custom_mode(self, mode: str) -> int:
         """The heartbeat's custom_mode of a mode name."""
@@ -69,10 +71,12 @@ PX4 = Autopilot("px4", mavlink.MAV_AUTOPILOT_PX4, "POSCTL",
                 {"POSCTL": HOLD, "LOITER": HOLD, "TAKEOFF": TAKEOFF, "LAND": LAND,
                  "OFFBOARD": OFFBOARD},
                 takeoff_mode="TAKEOFF", landing_mode="LAND", offboard_mode="OFFBOARD",
-                hold_mode="LOITER", offboard_needs_stream=True, takeoff_relative=False)
+                hold_mode="LOITER", offboard_needs_stream=True, takeoff_relative=False,
+                pilot_mode="POSCTL")
 ARDUPILOT = Autopilot("ardupilot", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, "STABILIZE",
                       {"STABILIZE": HOLD, "ALT_HOLD": HOLD, "LOITER": HOLD, "POSHOLD": HOLD,
                        "LAND": LAND, "GUIDED": OFFBOARD},
                       takeoff_mode="GUIDED", landing_mode="LAND", offboard_mode="GUIDED",
-                      hold_mode="LOITER", offboard_needs_stream=False, takeoff_relative=True)
+                      hold_mode="LOITER", offboard_needs_stream=False, takeoff_relative=True,
+                      pilot_mode="LOITER")
 AUTOPILOTS = {a.name: a for a in (PX4, ARDUPILOT)}

@@ -23,12 +23,15 @@ class LinkFaults:
     first lies that far (horizontally) from where it armed; or None. The distance ties the
     fault to the mission's actions (each flies its length), whereas a sim time also counts
     the hover while the client plans, which at --speed 5 grows five-fold on a loaded
-    machine."""
+    machine. takeover_after_m: a pilot takes over once the vehicle is that far from where
+    it armed, as an RC mode switch does: the vehicle leaves OFFBOARD (GUIDED) for its hold
+    mode and no longer follows setpoints; or None."""
 
     heartbeat_stop_s: float | None = None
     range_fault: str | None = None
     range_fault_start: float = 0.0
     range_fault_after_m: float | None = None
+    takeover_after_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.range_fault is not None and self.range_fault not in RANGE_FAULTS:
@@ -36,9 +39,10 @@ class LinkFaults:
                              f"{self.range_fault!r}")
         if self.heartbeat_stop_s is not None and not self.heartbeat_stop_s >= 0:
             raise ValueError(f"the heartbeat stop must be >= 0 s, got {self.heartbeat_stop_s}")
-        if self.range_fault_after_m is not None and not self.range_fault_after_m >= 0:
-            raise ValueError(f"the range fault's distance must be >= 0 m, got "
-                             f"{self.range_fault_after_m}")
+        for name, metres in (("range fault", self.range_fault_after_m),
+                             ("takeover", self.takeover_after_m)):
+            if metres is not None and not metres >= 0:
+                raise ValueError(f"the {name}'s distance must be >= 0 m, got {metres}")
 
     def heartbeat_silenced(self, wall: float, armed_wall: float | None) -> bool:
         """Whether the heartbeat is silent at wall time `wall`."""

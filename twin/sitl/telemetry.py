@@ -84,11 +84,25 @@ class TelemetrySender:
 
     def range_fault(self) -> str | None:
         """The range fault active now (LinkFaults.range_fault_at)."""
-        q, faults = self.quadrotor, self.faults
-        if faults.range_fault_after_m is not None and self.armed_xy is not None:
-            away = float(np.hypot(*(q.true_state().position[:2] - self.armed_xy)))
-            self.farthest_m = max(self.farthest_m, away)
-        return faults.range_fault_at(q.time, self.armed_sim, self.farthest_m)
+        return self.faults.range_fault_at(self.quadrotor.time, self.armed_sim,
+                                          self.farthest_m)
+
+    def note_travel(self) -> None:
+        """Update farthest_m, and take over as a pilot would (LinkFaults.takeover_after_m)
+        once the vehicle is that far from where it armed, in flight and in OFFBOARD."""
+        faults = self.faults
+        if self.armed_xy is None or (faults.range_fault_after_m is None
+                                     and faults.takeover_after_m is None):
+            return
+        away = float(np.hypot(*(self.quadrotor.true_state().position[:2] - self.armed_xy)))
+        self.farthest_m = max(self.farthest_m, away)
+        commander = self.commander
+        if (faults.takeover_after_m is not None and self.stats.takeover_wall is None
+                and self.farthest_m >= faults.takeover_after_m
+                and commander.mode == commander.autopilot.offboard_mode):
+            wall = time.monotonic()
+            commander.request_mode(commander.autopilot.pilot_mode, wall)
+            self.stats.takeover_wall = wall
 
     # --- on the wall clock ------------------------------------------------------------------
     def send_wall_streams(self, wall: float) -> None:
@@ -168,6 +182,7 @@ class TelemetrySender:
                                    float(g[2]))
         if not rates.due(mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, now):
             return
+        self.note_travel()  # at the rangefinder's rate: 4 cm apart at 1 m/s
         fault = self.range_fault()
         cm, quality = self.range_cm(fault)
         if self.stats.range_fault_wall is None and fault is not None:

@@ -37,7 +37,8 @@ class SitlStats:
     rows (wall, command, result); failsafes (name, sim s) of the offboard-loss failsafe;
     heartbeat_stopped_wall: when --stop-heartbeat-after silenced the heartbeat, or None;
     range_fault_wall: when the first faulted DISTANCE_SENSOR reading was sent
-    (--range-fault), or None; refused_setpoints: SET_POSITION_TARGET_LOCAL_NED that PX4
+    (--range-fault), or None; takeover_wall: when --pilot-takeover switched the vehicle
+    to its hold mode, or None; refused_setpoints: SET_POSITION_TARGET_LOCAL_NED that PX4
     would refuse (twin.sitl.offboard); refused_missions: mission uploads refused."""
 
     setpoints: int = 0
@@ -50,6 +51,7 @@ class SitlStats:
     command_log: list = field(default_factory=list)
     heartbeat_stopped_wall: float | None = None
     range_fault_wall: float | None = None
+    takeover_wall: float | None = None
     refused_setpoints: int = 0
     refused_missions: int = 0
 
@@ -62,6 +64,7 @@ class SitlStats:
                     setpoint_log=self.setpoint_log, command_log=self.command_log,
                     heartbeat_stopped_wall=self.heartbeat_stopped_wall,
                     range_fault_wall=self.range_fault_wall,
+                    takeover_wall=self.takeover_wall,
                     refused_setpoints=self.refused_setpoints,
                     refused_missions=self.refused_missions)
 

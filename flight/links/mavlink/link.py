@@ -41,6 +41,7 @@ from flight.links.failsafe import (
     LinkLost,
     LowAltitude,
     LowHeightWatch,
+    ModeChanged,
     range_ok,
 )
 from flight.links.mavlink.clock import VehicleClock
@@ -51,7 +52,13 @@ from flight.links.mavlink.worker import run_worker
 from flight.links.protocol import FlightInfo, LinkError, RangeSamples, ground_points
 from planner.actions import Action, Pose
 from vehicle.frames import LocalFrame
-from vehicle.mavlink import arducopter_custom_mode, px4_mode_params
+from vehicle.mavlink import (
+    arducopter_custom_mode,
+    arducopter_mode_name,
+    px4_custom_mode,
+    px4_mode_name,
+    px4_mode_params,
+)
 from vehicle.reference import cornering_speed
 from vehicle.rotations import quat_to_matrix
 
@@ -110,7 +117,8 @@ class MavlinkLink:
     signing_key: 32-byte key or None. progress: called with one line per phase (None:
     silent). Attributes: fence (the Geofence), frame (the vehicle's LocalFrame), telemetry
     (what the vehicle reported, with the rejection counts), events (worker events seen),
-    link_state ("ok", "hold": link lost and holding, or "landed"), stats (the worker's
+    link_state ("ok", "hold": link lost and holding, "landed", or "released": the
+    vehicle left the mission's mode, ModeChanged), stats (the worker's
     setpoint count and largest gap, after close()).
     """
 
@@ -137,6 +145,8 @@ class MavlinkLink:
                          "--signing-key)")
         self.altitude = 0.0
         self._t_mission: float | None = None  # vehicle s at the end of start()
+        self._mission_mode: int | None = None  # the custom_mode flown in, while it is watched
+        self._mode_seen = False  # a heartbeat has reported it (they come at 1 Hz: late)
         self._low = LowHeightWatch(self.config.failsafe)  # the minimum-height failsafe
         self._low_at = 0.0  # vehicle s of the reading it fired on
         self._stream_id = 0
@@ -228,6 +238,16 @@ class MavlinkLink:
         if self.link_state == "landed":
             raise LinkLost(f"link to {self.spec} lost (no heartbeat or pose) for over "
                            f"{self.config.failsafe.link_loss_s:g} s: held, then landed")
+        mode = self.telemetry.custom_mode
+        if mode == self._mission_mode:
+            self._mode_seen = True
+        elif self._mode_seen and self._mission_mode is not None and self.link_state == "ok":
+            self.link_state = "released"
+            self._inbox.put(("stop_stream",))  # and the worker's close lands nothing
+            names = px4_mode_name if self.px4 else arducopter_mode_name
+            raise ModeChanged(f"the vehicle left {names(self._mission_mode)} for "
+                              f"{names(mode)} (a pilot took over, or its own failsafe): "
+                              f"setpoints stopped, the vehicle left to it, not landed")
 
     def position(self) -> tuple[float, np.ndarray]:
         """The latest position: (vehicle s, ENU m (3,)). LinkError before any."""
@@ -364,6 +384,11 @@ class MavlinkLink:
                    c.link_timeout + float(np.linalg.norm(target - here)) / c.speed * 3,
                    f"{self.spec} did not reach the start pose")
         self._t_mission = self._vehicle_now()
+        # Watched from here to the landing, once a heartbeat has reported it (the last one
+        # may predate the switch: PX4's heartbeat comes at 1 Hz).
+        self._mission_mode = (px4_custom_mode("OFFBOARD") if self.px4
+                              else arducopter_custom_mode("GUIDED"))
+        self._mode_seen = False
         self._wait_vehicle_time(self._t_mission + c.hold_time)
         self._mark_span()
         self._say("mapping")
@@ -430,7 +455,7 @@ class MavlinkLink:
     def hold(self) -> None:
         """Hover at the current estimate (mapping altitude) for hold_time vehicle seconds.
         Nothing after a link-loss landing (a landing vehicle gets no setpoints)."""
-        if self._t_mission is None or self.link_state == "landed":
+        if self._t_mission is None or self.link_state in ("landed", "released"):
             return
         p = self.position()[1].copy()
         p[2] = self.altitude
@@ -442,8 +467,9 @@ class MavlinkLink:
         """MAV_CMD_NAV_LAND; wait until the vehicle reports itself disarmed. After a
         link-loss landing the worker has already sent (and repeats) NAV_LAND: return."""
         self._inbox.put(("stop_stream",))
-        if self.link_state == "landed":
+        if self.link_state in ("landed", "released"):  # landing, or not ours to land
             return
+        self._mission_mode = None  # NAV_LAND changes it: ours
         self._say("landing")
         self._command(mavlink.MAV_CMD_NAV_LAND, accept_in_progress=True)
         self._wait(lambda: not self.telemetry.armed, self.config.link_timeout * 6,
