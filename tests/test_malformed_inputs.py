@@ -439,6 +439,7 @@ def test_an_area_smaller_than_the_actions_is_named(tmp_path, capsys, terrain, si
     ("--speed", "inf"),  # accepted: an unpaced vehicle
     ("--seed", "-1"),  # numpy's "expected non-negative integer"
     ("--range-fault", "stuck@nan"), ("--range-fault", "low@-1m"), ("--range-fault", "low@xm"),
+    ("--pilot-takeover", "-1"), ("--pilot-takeover", "nan"),
     ("--stats", "{tmp}/no/such/folder/stats.json"),  # refused only when written, at the end
 ])
 def test_a_bad_sitl_flag_is_refused_before_it_serves(tmp_path, capsys, flag, value):
