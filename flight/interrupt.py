@@ -66,17 +66,12 @@ def stop_signals_interrupt() -> Iterator[None]:
             raised.append(signum)
             raise Terminated(signum)
 
-    saved = {}
-    for signum in STOP_SIGNALS:
-        if signal.getsignal(signum) is not signal.SIG_IGN:
-            saved[signum] = signal.signal(signum, handler)
-    _ACTIVE.append((handler, tuple(saved)))
-    try:
-        yield
-    finally:
-        _ACTIVE.pop()
-        for signum, old in saved.items():
-            signal.signal(signum, old if old is not None else signal.SIG_DFL)
+    with _handled(STOP_SIGNALS, handler) as saved:
+        _ACTIVE.append((handler, tuple(saved)))
+        try:
+            yield
+        finally:
+            _ACTIVE.pop()
 
 
 DEFERRABLE = (signal.SIGINT, *STOP_SIGNALS)
@@ -102,21 +97,29 @@ def deferred() -> Iterator[None]:
     def record(signum, _frame) -> None:
         received.append(signum)
 
-    saved = {}
-    for signum in DEFERRABLE:
-        if signal.getsignal(signum) is not signal.SIG_IGN:
-            saved[signum] = signal.signal(signum, record)
-    try:
+    with _handled(DEFERRABLE, record) as saved:
         yield
-    finally:
-        for signum, old in saved.items():
-            signal.signal(signum, old if old is not None else signal.SIG_DFL)
     if received:
         signum, old = received[0], saved[received[0]]
         if callable(old):
             old(signum, None)
         else:  # SIG_DFL (or a handler set outside Python): what the signal would have done
             signal.raise_signal(signum)
+
+
+@contextlib.contextmanager
+def _handled(signums: tuple[int, ...], handler) -> Iterator[dict]:
+    """`handler` for each of `signums` that is not ignored, for the block (yields {signal:
+    the handler it replaced}); then each as it was (SIG_DFL for one set outside Python)."""
+    saved = {}
+    try:
+        for signum in signums:
+            if signal.getsignal(signum) is not signal.SIG_IGN:
+                saved[signum] = signal.signal(signum, handler)
+        yield saved
+    finally:
+        for signum, old in saved.items():
+            signal.signal(signum, old if old is not None else signal.SIG_DFL)
 
 
 _ACTIVE: list = []  # (handler, its signals) of the stop_signals_interrupt blocks open

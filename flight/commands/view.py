@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from flight.config import ConfigError
+from flight.output.durable import is_open_file_at
 from flight.output.recorder import viewer_executable
 from flight.output.rrd import read_entities, recordings_of
 
@@ -22,15 +23,6 @@ def _entities(path: Path) -> dict[str, dict]:
         return read_entities(path)
     except Exception as exc:  # rerun's reader raises its own kinds on a damaged file
         raise ConfigError(f"cannot read recording {path}: {exc}") from None
-
-
-def _is_stdout(path: Path) -> bool:
-    """Whether `path` is the file or pipe this process's stdout (descriptor 1) writes to."""
-    try:
-        here, out = os.stat(path), os.fstat(1)
-    except OSError:
-        return False
-    return (here.st_dev, here.st_ino) == (out.st_dev, out.st_ino)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,8 +49,9 @@ def run(args: argparse.Namespace) -> int:
         screenshot(paths, Path(args.screenshot))
         # Not into the picture: `--screenshot /dev/stdout` (or a path that is stdout's file)
         # streams the PNG there, and a line after it would be trailing bytes past its end.
-        print(f"wrote {args.screenshot}",
-              file=sys.stderr if _is_stdout(Path(args.screenshot)) else sys.stdout)
+        to_stdout = is_open_file_at(1, args.screenshot)  # (descriptor 1 is always open:
+        # flight.output.console.open_closed_standard_streams)
+        print(f"wrote {args.screenshot}", file=sys.stderr if to_stdout else sys.stdout)
         return 0
     names = " ".join(str(p) for p in paths)
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):

@@ -180,6 +180,16 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     remove_stale_temporaries(path)
 
 
+def is_open_file_at(fd: int, path: str | Path) -> bool:
+    """Whether the open file `fd` is the file at `path` (False when nothing is there)."""
+    try:
+        at = os.stat(path)
+    except FileNotFoundError:
+        return False
+    mine = os.fstat(fd)
+    return (at.st_dev, at.st_ino) == (mine.st_dev, mine.st_ino)
+
+
 def _not_regular(path: Path) -> bool:
     """Whether `path` exists and is neither a regular file nor a folder (a device, a FIFO,
     a socket)."""

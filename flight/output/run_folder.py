@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from flight.config import ConfigError
+from flight.output.durable import is_open_file_at
 
 RUNS = Path("runs")
 LOCK_FILE = ".lock"
@@ -30,16 +31,6 @@ _HELD: dict[Path, int] = {}  # folder (resolved) -> the open lock file this proc
 # most NAME_MAX bytes and a file in it ("results/trials.jsonl", "observations.csv").
 PATH_ROOM = 255 + 1 + 32
 LOCK_TRIES = 100  # a lock file removed this often under us is not a discarding command
-
-
-def _is_at(fd: int, path: Path) -> bool:
-    """Whether the open file `fd` is still the file at `path`."""
-    try:
-        at = os.stat(path)
-    except FileNotFoundError:
-        return False
-    mine = os.fstat(fd)
-    return (at.st_dev, at.st_ino) == (mine.st_dev, mine.st_ino)
 
 
 def lock_folder(path: Path) -> bool:
@@ -63,7 +54,7 @@ def lock_folder(path: Path) -> bool:
             os.close(fd)
             raise ConfigError(f"{path} is in use by another bopomdp command (pid {holder}): "
                               f"wait for it to end, or choose another --out") from None
-        if _is_at(fd, lock_path):
+        if is_open_file_at(fd, lock_path):
             break
         # The file was removed (a discarding holder) between our open and our lock: the
         # lock is on a file no other command will open. Take the one at the path.
