@@ -237,8 +237,11 @@ class ContinuousMyopicPlanner(MyopicPlanner):
             found[a.turn] = a
             return -look.step(look.root, look.block((a.turn,), a.points), extend=False)[0]
 
-        res = minimize_scalar(negative_reward, bounds=cell, method="bounded",
-                              options={"xatol": 1e-4})
+        # A refused turn scores inf; Brent's parabola through it is NaN, on which it takes a
+        # golden-section step instead: what we want, so numpy's warning is not the user's.
+        with np.errstate(invalid="ignore"):
+            res = minimize_scalar(negative_reward, bounds=cell, method="bounded",
+                                  options={"xatol": 1e-4})
         if math.isfinite(res.fun) and -res.fun > values[best]:
             a = found[float(np.clip(res.x, lo, hi))]
             offered, values, best = offered + [a], values + [-float(res.fun)], len(offered)

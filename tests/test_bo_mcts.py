@@ -259,6 +259,23 @@ def test_continuous_myopic_is_no_worse_than_the_five_and_finds_the_grid_optimum(
     assert (max(np.abs(turns)) > np.pi / 3) == (hi > np.pi / 3)
 
 
+def test_continuous_myopic_near_a_wall_warns_nothing():
+    # Near the wall some turns of the searched cell are refused (they score inf), and Brent's
+    # parabola through them was NaN: numpy warned, and under -W error the flight crashed (3
+    # of these 78 poses did). Now the search is silent and picks an offered turn.
+    import warnings
+
+    gp = belief()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for x in np.linspace(_EDGE - 1.0, _EDGE, 6):
+            for heading in np.linspace(-np.pi, np.pi, 13):
+                d = make_planner("myopic-continuous", PlannerConfig(),
+                                 np.random.default_rng(0), ACTIONS).decide(
+                                     gp, Pose(float(x), 0.0, float(heading)))
+                assert ACTIONS.offers(d.action) or d.action.index == -1
+
+
 def test_continuous_planners_come_after_the_papers():
     names = list(PLANNERS)
     assert names[:6] == ["random", "explorer", "myopic", "sbo", "bopomdp", "exhaustive"]
