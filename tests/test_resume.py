@@ -11,6 +11,7 @@ import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from flight.cli import main
@@ -349,30 +350,65 @@ def test_a_mavlink_flight_resumes_from_its_own_run_json(tmp_path, capsys, monkey
     assert telemetry["range_invalid"] > first_refused["range_invalid"]  # the second's too
 
 
-def test_an_older_steps_log_without_telemetry_resumes_in_its_own_columns(
-        tmp_path, capsys, kinematic_reference):
-    """A steps.csv written before telemetry refusals were logged (STEP_COLUMNS_V1) is read
-    (counting none) and continued in its own columns; the flight is the same one."""
-    from flight.mission.logs import STEP_COLUMNS, STEP_COLUMNS_V1
+@pytest.mark.parametrize("version", ["V1", "V2"])
+def test_an_older_steps_log_resumes_in_its_own_columns(tmp_path, capsys, kinematic_reference,
+                                                       version):
+    """A steps.csv written before the chosen turn was logged (STEP_COLUMNS_V2), or before the
+    telemetry refusals were too (STEP_COLUMNS_V1), is read (counting none) and continued in
+    its own columns; the flight is the same one (the five offered actions need no turn)."""
+    from flight.mission import logs
 
+    old = getattr(logs, f"STEP_COLUMNS_{version}")
     out = tmp_path / "run"
     _kill_after(KINEMATIC, out, 4)
     with (out / "steps.csv").open(newline="") as fh:
         rows = list(csv.reader(fh))
-    assert tuple(rows[0]) == STEP_COLUMNS
+    assert tuple(rows[0]) == logs.STEP_COLUMNS
     with (out / "steps.csv").open("w", newline="") as fh:  # as the older version wrote it
-        csv.writer(fh).writerows(r[:len(STEP_COLUMNS_V1)] for r in rows)
-    assert load_resume(out).telemetry_rejected == {}
+        csv.writer(fh).writerows(r[:len(old)] for r in rows)
+    if version == "V1":
+        assert load_resume(out).telemetry_rejected == {}
     assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
     capsys.readouterr()
     with (out / "steps.csv").open(newline="") as fh:
         resumed = list(csv.reader(fh))
-    assert tuple(resumed[0]) == STEP_COLUMNS_V1
-    assert {len(r) for r in resumed} == {len(STEP_COLUMNS_V1)}
+    assert tuple(resumed[0]) == old
+    assert {len(r) for r in resumed} == {len(old)}
     reference = _steps_without_wall_times(kinematic_reference / "steps.csv")
     assert _steps_without_wall_times(out / "steps.csv") == [
-        {k: v for k, v in r.items() if k != "telemetry_rejected"} for r in reference]
+        {k: v for k, v in r.items() if k in old} for r in reference]
     assert _summary(out) == _summary(kinematic_reference)
+
+
+# Continuous planners fly turns between the offered ones (a 2-step look-ahead keeps them
+# quick); the widened tree as the README's best variant flies it (+-90 seeded with the five).
+CONTINUOUS = {
+    "myopic-continuous": ["--planner", "myopic-continuous"],
+    "bopomdp-continuous": ["--planner", "bopomdp-continuous", "--max-turn-deg", "90",
+                           "--discrete-turn-deg", "60", "--widen-k", "2"],
+}
+
+
+@pytest.mark.parametrize("planner", list(CONTINUOUS))
+def test_a_continuous_planners_flight_resumes_to_the_uninterrupted_files(tmp_path, capsys,
+                                                                         planner):
+    """A continuous planner's turn is not one of the offered actions: the replay flies the
+    logged turn (steps.csv's action_turn), not the offered action nearest its end, so the
+    flight resumed after a kill is the uninterrupted one."""
+    argv = [*KINEMATIC, *CONTINUOUS[planner]]
+    reference = tmp_path / "reference"
+    assert main([*argv, "--out", str(reference)]) == 0
+    capsys.readouterr()
+    with (reference / "steps.csv").open(newline="") as fh:
+        turns = [float(r["action_turn"]) for r in list(csv.DictReader(fh))[1:]]
+    offered = np.radians([-60.0, -30.0, 0.0, 30.0, 60.0])
+    # the case this is about: before the cut at step 6, turns no offered action makes
+    assert any(np.min(np.abs(offered - t)) > 1e-9 for t in turns[:6]), turns
+    out = tmp_path / "run"
+    _cut(reference, out, 6, 7)
+    assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert_same_flight(out, reference)
 
 
 def test_the_telemetry_counts_are_summed_from_every_row(tmp_path):

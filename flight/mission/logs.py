@@ -11,9 +11,11 @@ reads them back):
   noise variance, prior mean, fit count; empty with fixed hyper-parameters) so a resumed
   belief is the one the flight had, the learner's wall time after the step, and the
   telemetry the link refused during the step (JSON counts by reason: a MAVLink link's
-  checks; empty when none), so a resumed flight's summary counts them over the whole flight.
-  A steps.csv of an older version, without that last column (STEP_COLUMNS_V1), is read
-  and continued in its own columns.
+  checks; empty when none), so a resumed flight's summary counts them over the whole flight,
+  and the chosen action's turn (rad), so a resumed flight flies a continuous planner's turn
+  again exactly (its end pose alone does not give the turn to the last bit).
+  A steps.csv of an older version, without the last column or the last two
+  (STEP_COLUMNS_V2, STEP_COLUMNS_V1), is read and continued in its own columns.
 
 Both are appended a step at a time, fsynced (flight.output.durable): a crash loses nothing
 measured. A full disk (ENOSPC, EFBIG under a file-size limit, EDQUOT) is a failsafe,
@@ -39,9 +41,13 @@ OBSERVATION_COLUMNS = ("step", "t", "x", "y", "z", "range_m", "valid")
 SCREENED_COLUMNS = (*OBSERVATION_COLUMNS, "accepted", "reason")
 STEP_COLUMNS = ("step", "decision", "action_end_x", "action_end_y", "action_end_heading",
                 "end_x", "end_y", "end_heading", "reward", "accumulated", "planning_time_s",
-                "rng_state", "belief_state", "fit_time_s", "telemetry_rejected")
-# steps.csv before it logged the telemetry refusals (still read and continued as it is).
-STEP_COLUMNS_V1 = STEP_COLUMNS[:-1]
+                "rng_state", "belief_state", "fit_time_s", "telemetry_rejected",
+                "action_turn")
+# steps.csv before it logged the chosen turn, and before that the telemetry refusals (both
+# still read and continued as they are).
+STEP_COLUMNS_V2 = STEP_COLUMNS[:-1]
+STEP_COLUMNS_V1 = STEP_COLUMNS[:-2]
+STEP_HEADERS = (STEP_COLUMNS, STEP_COLUMNS_V2, STEP_COLUMNS_V1)
 
 
 
@@ -119,12 +125,12 @@ class ObservationLog:
 
 class StepLog:
     """steps.csv: one row per finished step (columns STEP_COLUMNS; an existing log of an
-    older version goes on in its own columns, STEP_COLUMNS_V1)."""
+    older version goes on in its own columns, STEP_COLUMNS_V2 or STEP_COLUMNS_V1)."""
 
     def __init__(self, path: str | Path) -> None:
         path = Path(path)
         header = _existing_header(path)
-        if header is not None and header not in (STEP_COLUMNS, STEP_COLUMNS_V1):
+        if header is not None and header not in STEP_HEADERS:
             raise _mismatch(path, header, "a steps log's", STEP_COLUMNS)
         self.columns = header or STEP_COLUMNS
         self._log = AppendLog(path, ",".join(STEP_COLUMNS) + "\r\n")
@@ -134,16 +140,19 @@ class StepLog:
               planning_time_s: float = 0.0, decision: int = -1,
               action_end: Pose | None = None, rng_state: dict | None = None,
               belief_state: dict | None = None, fit_time_s: float = 0.0,
-              telemetry_rejected: dict[str, int] | None = None) -> None:
+              telemetry_rejected: dict[str, int] | None = None,
+              action_turn: float = math.nan) -> None:
         a = action_end if action_end is not None else Pose(math.nan, math.nan, math.nan)
         row = [int(step), int(decision), repr(float(a.x)), repr(float(a.y)),
                repr(float(a.heading)), repr(float(end.x)), repr(float(end.y)),
                repr(float(end.heading)), repr(float(reward)), repr(float(accumulated)),
                repr(float(planning_time_s)), json.dumps(rng_state) if rng_state else "",
                json.dumps(belief_state) if belief_state else "", repr(float(fit_time_s))]
-        if self.columns == STEP_COLUMNS:
+        if self.columns != STEP_COLUMNS_V1:
             row.append(json.dumps(telemetry_rejected, sort_keys=True)
                        if telemetry_rejected else "")
+        if self.columns == STEP_COLUMNS:
+            row.append(repr(float(action_turn)))
         _append(self._log, _csv_line([row]))
 
     def close(self) -> None:

@@ -301,7 +301,8 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
                 rng_state = getattr(getattr(planner, "rng", None), "bit_generator", None)
                 steps_log.write(step, end, reward, total, dt, index, action.end,
                                 rng_state.state if rng_state is not None else None,
-                                belief_state(belief, learner), fit_times[-1], refused)
+                                belief_state(belief, learner), fit_times[-1], refused,
+                                action.turn)
             if on_step is not None:
                 on_step(StepRecord(step, pose, action, reward, total, dt, samples, decision,
                                    belief, learning))

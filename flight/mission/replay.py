@@ -72,11 +72,19 @@ def replayable(link: DroneLink) -> bool:
     return bool(getattr(link, "replayable", False))
 
 
-def logged_action(actions: ActionSet, pose: Pose, end: Pose) -> Action:
-    """The action offered at `pose` whose end is nearest the logged `end` (the very one,
-    at distance 0, when the replay is exact)."""
-    return min(actions.actions(pose),
-               key=lambda a: math.hypot(a.end.x - end.x, a.end.y - end.y))
+def logged_action(actions: ActionSet, pose: Pose, end: Pose,
+                  turn: float = math.nan) -> Action:
+    """The logged action from `pose`: the offered one that ends at the logged `end`; else
+    (a continuous planner's turn between the offered ones) the shape at the logged `turn`;
+    in a log without turns, the offered action whose end is nearest `end`."""
+    offered = actions.actions(pose)
+    nearest = min(offered, key=lambda a: math.hypot(a.end.x - end.x, a.end.y - end.y))
+    if nearest.end == end or not math.isfinite(turn):
+        return nearest
+    lo, hi = actions.turn_bounds
+    if not lo <= turn <= hi:  # not a turn this action space makes: the replay will differ
+        return nearest
+    return actions.action_at(pose, turn)
 
 
 def same_readings(samples: RangeSamples, logged: LoggedReadings) -> bool:
@@ -101,7 +109,8 @@ def replay(resume: ResumeState, start: Pose, link: DroneLink, belief: GaussianPr
         if fly:
             if defence is not None:
                 wait_for_pose(link, defence)
-            samples = link.fly(logged_action(actions, link.pose(), logged.action_end))
+            samples = link.fly(logged_action(actions, link.pose(), logged.action_end,
+                                             logged.action_turn))
             if not mismatch and not (same_readings(samples, logged.readings)
                                      and link.pose() == logged.end):
                 mismatch = logged.step

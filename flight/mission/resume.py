@@ -27,7 +27,7 @@ from flight.mission.logs import (
     OBSERVATION_COLUMNS,
     SCREENED_COLUMNS,
     STEP_COLUMNS,
-    STEP_COLUMNS_V1,
+    STEP_HEADERS,
 )
 from flight.output.durable import write_atomic
 from planner.actions import Pose
@@ -87,7 +87,8 @@ class LoggedReadings:
 class LoggedStep:
     """One finished step of steps.csv. action_end: the chosen action's end pose. end: the
     estimated pose after it. reward, accumulated: as logged. planning_time_s, fit_time_s:
-    wall times, s. readings: its rows of observations.csv."""
+    wall times, s. readings: its rows of observations.csv. action_turn: the chosen action's
+    heading change, rad (NaN in a log older than that column)."""
 
     step: int
     action_end: Pose
@@ -97,6 +98,7 @@ class LoggedStep:
     planning_time_s: float
     fit_time_s: float
     readings: LoggedReadings
+    action_turn: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -221,12 +223,13 @@ def _counts(text: str, what: str, where: str) -> dict[str, int]:
 
 def read_steps(path: Path) -> list[dict[str, Any]]:
     """The rows of steps.csv, checked: header (STEP_COLUMNS, or an older version's
-    STEP_COLUMNS_V1, whose rows then count no telemetry), step numbers 0, 1, 2, ..., finite
-    poses. No rows (the file missing, empty or only its header: a flight killed before it
+    STEP_COLUMNS_V2, whose rows then log no turn, or STEP_COLUMNS_V1, whose rows count no
+    telemetry either), step numbers 0, 1, 2, ..., finite poses.
+    No rows (the file missing, empty or only its header: a flight killed before it
     logged its start) is an empty list."""
     if not path.exists() or (path.is_file() and path.stat().st_size == 0):
         return []
-    _, records = _records(path, (STEP_COLUMNS, STEP_COLUMNS_V1))
+    _, records = _records(path, STEP_HEADERS)
     out = []
     for where, rec in records:
         rec["step"] = _int(rec["step"], "step", where)
@@ -244,6 +247,7 @@ def read_steps(path: Path) -> list[dict[str, Any]]:
             rec[key] = _json_object(rec[key], key, where)
         rec["telemetry_rejected"] = _counts(rec.get("telemetry_rejected", ""),
                                             "telemetry_rejected", where)
+        rec["action_turn"] = _float(rec.get("action_turn", "nan"), "action_turn", where)
         out.append(rec)
     return out
 
@@ -311,7 +315,7 @@ def load_resume(run_dir: str | Path) -> ResumeState:
                                    s["action_end_heading"]),
                    Pose(s["end_x"], s["end_y"], s["end_heading"]), s["reward"],
                    s["accumulated"], s["planning_time_s"], s["fit_time_s"],
-                   LoggedReadings.of(by_step.get(s["step"], [])))
+                   LoggedReadings.of(by_step.get(s["step"], [])), s["action_turn"])
         for s in steps[1:])
     cut = by_step.get(done + 1)
     start = Pose(steps[0]["end_x"], steps[0]["end_y"], steps[0]["end_heading"]) if steps \
