@@ -59,7 +59,7 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
     from twin.sitl.link_faults import RANGE_FAULTS
 
 PROG = "bopomdp"
-COMMANDS = ("fly", "experiment", "sitl", "faults", "view")
+COMMANDS = ("fly", "experiment", "compare", "sitl", "faults", "view")
 MUJOCO_COMMANDS = ("fly", "experiment", "sitl", "faults")  # those that may load the twin
 TERRAINS = ", ".join(GENERATORS)
 LIMITS_HELP = (f"Limits (flight.limits; past one, a one-line refusal before anything is "
@@ -349,6 +349,26 @@ def _faults_parser(sub) -> None:
     faults.add_argument("--quiet", action="store_true", help="no progress")
 
 
+def _compare_parser(sub) -> None:
+    compare = sub.add_parser(
+        "compare", help="one planner of an experiment run against another, trial by trial",
+        description="Pair one planner's trials in one experiment run (or sweep cell: "
+                    "SWEEP/CELL) with another planner's in the same run or another, trial "
+                    "by trial (trial i starts every planner of a seed from one pose): A minus "
+                    "B on accumulated reward, RMSE, WRMSE and MNLL, with 95 %% intervals, "
+                    "Wilcoxon p-values and the trials higher and lower. Runs whose trials "
+                    "fly other flights (terrain, steps, seed, sensor, ...) are refused; the "
+                    "settings that differ are listed. The folders are only read.")
+    compare.add_argument("run_a", metavar="RUN_A", help="an experiment's run folder")
+    compare.add_argument("planner_a", metavar="PLANNER_A", help="a planner it ran")
+    compare.add_argument("run_b", metavar="RUN_B",
+                         help="the same run folder or another")
+    compare.add_argument("planner_b", metavar="PLANNER_B", help="a planner that ran")
+    compare.add_argument("--json", action="store_true",
+                         help="print the comparison as JSON (summary.json's paired entry, "
+                              "the settings that differ, the median planning times)")
+
+
 def _view_parser(sub) -> None:
     view = sub.add_parser(
         "view", help="open a run's recording in the rerun viewer",
@@ -372,7 +392,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "--help` lists a command's flags.")
     parser.add_argument("--version", action="version", version=f"{PROG} {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for add in (_fly_parser, _experiment_parser, _sitl_parser, _faults_parser, _view_parser):
+    for add in (_fly_parser, _experiment_parser, _compare_parser, _sitl_parser, _faults_parser,
+                _view_parser):
         add(sub)
     return parser
 
@@ -407,6 +428,10 @@ def _dispatch(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         from flight.commands import experiment
 
         return experiment.run(args)
+    if args.command == "compare":
+        from flight.commands import compare
+
+        return compare.run(args)
     if args.command == "sitl":
         from flight.commands import sitl
 

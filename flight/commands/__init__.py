@@ -2,6 +2,7 @@
 
 fly         one mapping mission into a run folder
 experiment  the paper's comparisons, sweeps, Figure compTraj
+compare     one run's planner against another's, trial by trial
 faults      the fault campaign
 sitl        the twin as a MAVLink vehicle
 view        open (or list) a run's recordings

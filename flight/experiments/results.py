@@ -80,6 +80,23 @@ def from_record(rec: dict[str, Any]) -> TrialResult:
                        rec.get("rejected"))
 
 
+def _keep(finished: dict[tuple[str, str, int], dict[str, Any]], rec: dict[str, Any]) -> None:
+    """Keep `rec` as its run's latest record (a success supersedes a failure)."""
+    key = (rec["cell"], rec["planner"], int(rec["trial"]))
+    old = finished.get(key)
+    if old is None or "error" in old or "error" not in rec:
+        finished[key] = rec
+
+
+def read_results(path: str | Path) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """A results log's latest record of each (cell, planner, trial), read without touching
+    the file (a run may be writing it: a last line cut short is ignored, not dropped)."""
+    finished: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for rec in read_json_lines(Path(path), check_record, "a result record", repair=False):
+        _keep(finished, rec)
+    return finished
+
+
 class ResultsLog:
     """The results log at `path`. Opening an existing one drops a last line cut short by a
     crash and checks every other (check_record: ConfigError naming the line). `finished`
@@ -90,19 +107,13 @@ class ResultsLog:
         self.finished: dict[tuple[str, str, int], dict[str, Any]] = {}
         if self.path.exists():
             for rec in read_json_lines(self.path, check_record, "a result record"):
-                self._keep(rec)
+                _keep(self.finished, rec)
         self._log = AppendLog(self.path)
-
-    def _keep(self, rec: dict[str, Any]) -> None:
-        key = (rec["cell"], rec["planner"], int(rec["trial"]))
-        old = self.finished.get(key)
-        if old is None or "error" in old or "error" not in rec:
-            self.finished[key] = rec
 
     def append(self, rec: dict[str, Any]) -> None:
         """Write one record and make it durable before returning."""
         self._log.append(json.dumps(rec, allow_nan=True) + "\n")
-        self._keep(rec)
+        _keep(self.finished, rec)
 
     def close(self) -> None:
         self._log.close()

@@ -49,10 +49,9 @@ def paired_comparison(a: Sequence[TrialResult], b: Sequence[TrialResult]) -> dic
         entry["positive"], entry["negative"] = positive, negative
         entry["sign_test_p"] = (float(stats.binomtest(positive, positive + negative).pvalue)
                                 if positive + negative else None)
-        try:
-            entry["wilcoxon_p"] = float(stats.wilcoxon(d).pvalue) if len(d) >= 2 else None
-        except ValueError:  # every difference zero
-            entry["wilcoxon_p"] = None
+        # No test where every difference is zero (scipy warns and says 1, or raised before)
+        entry["wilcoxon_p"] = (float(stats.wilcoxon(d).pvalue)
+                               if len(d) >= 2 and np.any(d != 0) else None)
         out[f"{key}_diff"] = entry
     return out
 

@@ -113,14 +113,15 @@ class AppendLog:
             self._fd = -1
 
 
-def read_json_lines(path: Path, check, what: str) -> list[dict[str, Any]]:
+def read_json_lines(path: Path, check, what: str, repair: bool = True) -> list[dict[str, Any]]:
     """The records of an AppendLog of JSON lines at `path`: a last line cut short by a kill
-    is dropped from the file (the write it interrupted), every other line must parse and
-    pass check(record) (ValueError), else ConfigError (a ValueError: bad input, one line)
-    naming the line as not `what`."""
+    is dropped from the file (the write it interrupted; with `repair` False, by a reader
+    that holds no lock, only ignored: it may be a live writer's line), every other line must
+    parse and pass check(record) (ValueError), else ConfigError (a ValueError: bad input,
+    one line) naming the line as not `what`."""
     data = path.read_bytes()
     cut = data.rfind(b"\n") + 1
-    if cut < len(data):
+    if cut < len(data) and repair:
         with path.open("r+b") as fh:
             fh.truncate(cut)
             os.fsync(fh.fileno())
