@@ -250,6 +250,7 @@ def flight_summary(result: MissionResult, plan: FlightPlan, link: DroneLink,
         "rejected": result.rejected,
         "stop_reason": result.reason,
         "telemetry_rejected": result.telemetry_rejected,  # steps.csv's, over the flight
+        "late_plans": int(getattr(link, "late_plans", 0)),  # this session's (StalePlan)
         "faults": [str(f) for f in plan.faults],
         "wall_time_s": wall_time_s,
         "config": config.to_dict(),
@@ -385,6 +386,12 @@ def _fly(args, plan: FlightPlan, folder: RunFolder, process: RecorderProcess | N
                   f"{result.replay_mismatch}'s readings (another machine or version?): the "
                   f"belief is the logged one, the flight from there differs from an "
                   f"uninterrupted one", file=sys.stderr)
+        late = int(getattr(link, "late_plans", 0))  # summary.json has it, --quiet or not
+        if late and not args.quiet:
+            print(f"bopomdp: note: {late} of the actions were planned again from where the "
+                  f"vehicle had stopped: their first plans came after it had flown on from "
+                  f"where they were made (fewer --iterations or a smaller --depth plan in "
+                  f"time)", file=sys.stderr)
         # The results first, the recording last: a recording that fails costs only itself.
         refused = _write_results(out, result, plan, link, wall)
     except BaseException:

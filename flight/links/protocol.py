@@ -24,6 +24,14 @@ class LinkError(ValueError):
     command as bad input)."""
 
 
+class StalePlan(Exception):
+    """fly(action) flew nothing: the vehicle is no longer where the action was planned from.
+    A real vehicle flies on while the mission plans, along the previous action's stream (a
+    straight coast, then braking); a plan that comes late would start where the vehicle
+    was, not where it is. The vehicle holds where it stopped; plan again from pose(). A
+    plan made at rest is never stale, so a link raises it at most once in a row."""
+
+
 @dataclass(frozen=True)
 class PoseTrace:
     """The vehicle's pose through one action, for the viewer.

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.links.failsafe import FailsafeError
-from flight.links.protocol import DroneLink, RangeSamples
+from flight.links.protocol import DroneLink, RangeSamples, StalePlan
 from flight.mission.build import check_altitude, make_action_set, make_belief
 from flight.mission.config import MissionConfig
 from flight.mission.defence import REASONS, DefenceConfig, screen, wait_for_pose
@@ -38,7 +38,7 @@ from flight.mission.guard import MissionGuard
 from flight.mission.logs import ObservationLog, StepLog, drop_rows_after
 from flight.mission.replay import replay, replayable
 from flight.mission.resume import ResumeState
-from planner.actions import Action, Pose
+from planner.actions import Action, ActionSet, Pose
 from planner.gp import GaussianProcess
 from planner.hyper import HyperLearner, LearningStep
 from planner.metrics import mnll, rmse, wrmse
@@ -59,6 +59,15 @@ def draw_start_pose(terrain: Terrain, margin: float, rng: np.random.Generator,
     y = rng.uniform(y0 + inset, y1 - inset)
     heading = rng.uniform(-np.pi, np.pi)
     return Pose(float(x), float(y), float(heading))
+
+
+def _decide(link: DroneLink, planner, belief: GaussianProcess,
+            actions: ActionSet) -> tuple[Pose, Decision, float]:
+    """The planner's decision from the link's pose now: (pose, decision, wall s)."""
+    pose = link.pose()
+    t0 = time.perf_counter()
+    decision = planner.decide(belief, pose, actions)
+    return pose, decision, time.perf_counter() - t0
 
 
 def action_reward(belief: GaussianProcess, action: Action, config: MissionConfig) -> float:
@@ -273,14 +282,17 @@ def run_mission(config: MissionConfig, link: DroneLink, planner, terrain: Terrai
             if defence is not None and not wait_for_pose(link, defence)[0]:
                 status = "failed_safe"  # the estimate never became usable: land, not fly
                 break
-            pose = link.pose()
-            t0 = time.perf_counter()
-            decision = planner.decide(belief, pose, actions)
+            pose, decision, dt = _decide(link, planner, belief, actions)
             action = decision.action
-            dt = time.perf_counter() - t0
             reward = action_reward(belief, action, config)
             try:
-                samples = link.fly(action)
+                try:
+                    samples = link.fly(action)
+                except StalePlan:  # the vehicle flew on while it planned: again, from rest
+                    pose, decision, again_s = _decide(link, planner, belief, actions)
+                    action, dt = decision.action, dt + again_s
+                    reward = action_reward(belief, action, config)
+                    samples = link.fly(action)
             except FailsafeError as exc:
                 # A failsafe that cut the action short returns what it read up to then: the
                 # step's rows (logged as a step cut short is, without its steps.csv row).

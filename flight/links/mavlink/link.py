@@ -46,10 +46,16 @@ from flight.links.failsafe import (
 )
 from flight.links.mavlink.clock import VehicleClock
 from flight.links.mavlink.connection import parse_link_spec
-from flight.links.mavlink.setpoints import GoTo, Hold, HoldHere, Spline, Stream
+from flight.links.mavlink.setpoints import GoTo, Hold, HoldHere, Spline, Stream, setpoint_at
 from flight.links.mavlink.telemetry import VehicleTelemetry, position_at
 from flight.links.mavlink.worker import run_worker
-from flight.links.protocol import FlightInfo, LinkError, RangeSamples, ground_points
+from flight.links.protocol import (
+    FlightInfo,
+    LinkError,
+    RangeSamples,
+    StalePlan,
+    ground_points,
+)
 from planner.actions import Action, Pose
 from vehicle.frames import LocalFrame
 from vehicle.mavlink import (
@@ -64,6 +70,12 @@ from vehicle.rotations import quat_to_matrix
 
 COMMAND_ATTEMPTS = 3
 OFFBOARD_PRIMING_S = 0.3  # setpoints stream this long before OFFBOARD is asked for
+
+
+# A new action's first setpoint this far (m) from the previous stream's: its plan came too
+# late (StalePlan). The vehicle tracks its setpoints within 0.1-0.2 m at the cruise speed;
+# a smaller jump is flown through, as a plan within the coast always was.
+STALE_JUMP_M = 0.15
 
 
 @dataclass(frozen=True)
@@ -154,6 +166,7 @@ class MavlinkLink:
         self._span: tuple[tuple[float, float], tuple[float, float]] | None = None
         self._pose_time: float | None = None  # vehicle s of the last pose() read
         self._spline: tuple[Spline, float] | None = None  # the last action's stream, start
+        self.late_plans = 0  # actions planned again: their first plan came too late (StalePlan)
         ctx = mp.get_context("spawn")
         self._inbox, self._outbox = ctx.Queue(), ctx.Queue()
         c = self.config
@@ -410,13 +423,24 @@ class MavlinkLink:
             self.send_stream(HoldHere(self.position()[1]))
             raise GeofenceBreach(f"action {action.name!r} leaves the geofence; refused")
         speed = cornering_speed(action, c.speed, c.max_lateral_accel)
-        # Straight on from the previous action: its stream still moves (coasting, braking)
-        # when the mission read the pose this action starts from; start there, at that speed.
-        v0, start_at = 0.0, None
+        # Straight on from the previous action: its stream still moves (coasting) when the
+        # mission read the pose this action starts from; start there, at that speed, as if
+        # it had started then (the coast and the spline's first metres nearly coincide).
+        v0, start_at, previous = 0.0, None, None
         if self._spline is not None and self._pose_time is not None:
             previous, t_prev = self._spline
-            v0, start_at = previous.speed_at(self._pose_time - t_prev), self._pose_time
+            v0 = previous.speed_at(self._pose_time - t_prev)
+            start_at = self._pose_time if v0 > 0 else None  # at rest: from where it holds
         stream = Spline(action, self.altitude, speed, v0, c.ramp_accel)
+        if start_at is not None:
+            # What the vehicle follows now against where this stream would have it: apart
+            # once the plan came late (the previous stream brakes, the coast runs straight
+            # past the spline's bend): plan again from where it stops.
+            now = self._vehicle_now()
+            jump = np.linalg.norm(setpoint_at(stream, now - start_at)[0].position
+                                  - setpoint_at(previous, now - t_prev)[0].position)
+            if jump > STALE_JUMP_M:
+                self._stale(previous, t_prev)
         t0 = self.send_stream(stream, start_at)
         self._spline = (stream, t0)
         t_end = t0 + stream.duration
@@ -427,6 +451,17 @@ class MavlinkLink:
             raise
         self._mark_span()
         return self._samples(t0, t_end, speed)
+
+    def _stale(self, previous: Spline, t_prev: float) -> None:
+        """The plan came too late: the vehicle, following the previous stream on (its coast
+        straight past the new spline's bend, then its braking), is no longer where the new
+        stream would have it. Wait until it stands, then StalePlan (the mission plans again
+        from there; the stream holds its stop point meanwhile)."""
+        self._wait_vehicle_time(t_prev + previous.stop_time)
+        self._pose_time = None
+        self.late_plans += 1
+        raise StalePlan("the plan came after the vehicle had flown on from where it was "
+                        "made; it stopped, to be planned again")
 
     def _samples(self, t0: float, t_end: float, speed: float) -> RangeSamples:
         """A row for each reading stamped in [t0, t_end] (vehicle s)."""

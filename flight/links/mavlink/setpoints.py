@@ -84,6 +84,11 @@ class Spline:
         """The reference's flight time, s."""
         return self.reference.duration
 
+    @cached_property
+    def stop_time(self) -> float:
+        """When the stream has braked to a stop past its end, s after its start."""
+        return self.duration + self.coast_s + self.speed / self.ramp_accel
+
     def speed_at(self, t: float) -> float:
         """The speed along the path t s after the start, m/s (0 once stopped)."""
         if t < self.duration:
