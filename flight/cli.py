@@ -16,7 +16,6 @@ import os
 import re
 import sys
 from collections.abc import Sequence
-from importlib import metadata
 from typing import NoReturn
 
 from flight.output.console import open_closed_standard_streams
@@ -38,10 +37,10 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
         BEHAVIOUR_DEFAULTS,
         DEFAULT_PLANNERS,
         DEFAULT_TRIALS,
+        EXECUTORS,
         EXPERIMENT_DEFAULTS,
         EXPERIMENT_LINKS,
     )
-    from flight.experiments.executors import EXECUTORS
     from flight.limits import describe_limits
     from flight.links.protocol import LinkError
     from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
@@ -88,10 +87,24 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _version() -> str:
+    from importlib import metadata  # lazy: 25 ms of every command's start, for --version
+
     try:
         return metadata.version("bopomdp-twin")
     except metadata.PackageNotFoundError:  # run from a checkout without installing it
         return "unknown (not installed)"
+
+
+class _VersionAction(argparse.Action):
+    """--version, argparse's own but looking the version up only when asked."""
+
+    def __init__(self, option_strings: list[str], dest: str = argparse.SUPPRESS) -> None:
+        super().__init__(option_strings, dest, default=argparse.SUPPRESS, nargs=0,
+                         help="show program's version number and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None) -> NoReturn:
+        print(f"{PROG} {_version()}")
+        parser.exit()
 
 
 def _link_kind(text: str) -> str:
@@ -370,7 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="A quadrotor digital twin that maps terrain "
                      "with BO-POMDP (Morere, Marchant, Ramos, ICRA 2017). `bopomdp COMMAND "
                      "--help` lists a command's flags.")
-    parser.add_argument("--version", action="version", version=f"{PROG} {_version()}")
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for add in (_fly_parser, _experiment_parser, _sitl_parser, _faults_parser, _view_parser):
         add(sub)

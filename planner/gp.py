@@ -27,8 +27,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.blas
 
 from planner.kernels import Kernel
 
@@ -224,6 +222,8 @@ class GaussianProcess(StoredReadings):
         m = X.shape[0]
         if m == 0:
             return
+        import scipy.linalg  # lazy: a 0.2 s import that `bopomdp --help` skips
+
         n = self._n
         if n + m > self._W.shape[0]:
             self._alloc(max(2 * self._W.shape[0], n + m))
@@ -368,6 +368,8 @@ class GaussianProcess(StoredReadings):
         preallocated storage; a C-ordered W is the Fortran-ordered upper factor W^T."""
         if B.shape[1] < 64:
             return self.W @ B
+        import scipy.linalg.blas  # lazy: a 0.2 s import that `bopomdp --help` skips
+
         Wt = np.ascontiguousarray(self.W).T
         return scipy.linalg.blas.dtrmm(1.0, Wt, np.asfortranarray(B), lower=0, trans_a=1)
 

@@ -30,9 +30,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.lapack
-import scipy.optimize
 
 from planner.gp import GaussianProcess
 from planner.kernels import Kernel
@@ -126,6 +123,8 @@ def neg_log_posterior(params: np.ndarray, X: np.ndarray, y: np.ndarray, template
     integrated out: the covariance is Ky + variance 1 1^T and the mean c0. fixed_mean:
     (c, s) for "fixed", "median" and (c0) "bayes".
     X (n, 2), y (n,)."""
+    import scipy.linalg.lapack  # lazy: a 0.2 s import that `bopomdp --help` skips
+
     kernel, noise = _unpack(params, template)
     n = len(y)
     K, dK = kernel.grad_theta(X)
@@ -224,6 +223,8 @@ def fit_hyperparameters(gp: GaussianProcess, priors: HyperPriors, mean: str = "g
     start = np.clip(np.concatenate([gp.kernel.theta, [math.log(max(gp.noise_var, 1e-300))]]),
                     lo, hi)
     starts = [start] + [rng.uniform(lo, hi) for _ in range(restarts)]
+    import scipy.optimize  # lazy: a 0.2 s import that `bopomdp --help` skips
+
     best, iterations = None, 0
     for x0 in starts:
         res = scipy.optimize.minimize(neg_log_posterior, x0, jac=True, method="L-BFGS-B",

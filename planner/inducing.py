@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.ndimage
 
 # The correlation, relative to k(0), past which a reading does not call for an inducing
 # point: 3.7 length scales for the RBF. A point added later, once a reading comes within
@@ -78,6 +77,8 @@ class Lattice:
         di, dj = np.meshgrid(np.arange(-rx, rx + 1) * hx, np.arange(-ry, ry + 1) * hy,
                              indexing="ij")
         disc = di**2 + dj**2 <= radius**2
+        import scipy.ndimage  # lazy: a 0.2 s import that `bopomdp --help` skips
+
         mask[i0:i1, j0:j1] = scipy.ndimage.binary_dilation(occupied, structure=disc)
         return mask
 

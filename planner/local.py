@@ -36,7 +36,6 @@ readings, see planner/sparse.py.)
 from __future__ import annotations
 
 import numpy as np
-import scipy.optimize
 
 from planner.gp import GaussianProcess
 from planner.kernels import Kernel
@@ -54,6 +53,8 @@ def screening_radius(kernel: Kernel, tol: float = LOCAL_TOL) -> float:
     hi = 1.0
     while phi(hi) > 0:
         hi *= 2.0
+    import scipy.optimize  # lazy: a 0.2 s import that `bopomdp --help` skips
+
     r_scaled = scipy.optimize.brentq(phi, 0.0, hi, xtol=1e-10)
     return float(r_scaled * np.max(np.atleast_1d(kernel.lengthscale)))
 

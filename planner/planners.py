@@ -17,7 +17,6 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from planner.actions import Action, ActionSet, Pose
 from planner.bo_mcts import BOMCTS, ActionBO
@@ -237,8 +236,10 @@ class ContinuousMyopicPlanner(MyopicPlanner):
             found[a.turn] = a
             return -look.step(look.root, look.block((a.turn,), a.points), extend=False)[0]
 
-        res = minimize_scalar(negative_reward, bounds=cell, method="bounded",
-                              options={"xatol": 1e-4})
+        import scipy.optimize  # lazy: a 0.2 s import that `bopomdp --help` skips
+
+        res = scipy.optimize.minimize_scalar(negative_reward, bounds=cell, method="bounded",
+                                             options={"xatol": 1e-4})
         if math.isfinite(res.fun) and -res.fun > values[best]:
             a = found[float(np.clip(res.x, lo, hi))]
             offered, values, best = offered + [a], values + [-float(res.fun)], len(offered)

@@ -43,9 +43,6 @@ import math
 from collections.abc import Iterator
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.blas
-import scipy.linalg.lapack
 
 from planner.gp import (
     Factor,
@@ -150,6 +147,8 @@ class SparseGP(StoredReadings):
         M = len(self.Z)
         Kuu = kernel(self.Z) + KUU_JITTER * kernel.variance * np.eye(M)
         Lu = jittered_cholesky(Kuu, kernel.variance, self.jitter_max, f" (Kuu, M = {M})")
+        import scipy.linalg  # lazy: a 0.2 s import that `bopomdp --help` skips
+
         self._Lu_inv = scipy.linalg.solve_triangular(Lu, np.eye(M), lower=True)
         self._derived = None
 
@@ -192,6 +191,8 @@ class SparseGP(StoredReadings):
         K22 = k(Zn) + KUU_JITTER * k.variance * np.eye(m)
         L22 = jittered_cholesky(K22 - L21 @ L21.T, k.variance, self.jitter_max,
                                 f" (Kuu, M = {M + m})")
+        import scipy.linalg  # lazy: a 0.2 s import that `bopomdp --help` skips
+
         L22_inv = scipy.linalg.solve_triangular(L22, np.eye(m), lower=True)
         self._Lu_inv = np.block([[self._Lu_inv, np.zeros((M, m))],
                                  [-L22_inv @ L21 @ self._Lu_inv, L22_inv]])
@@ -256,6 +257,9 @@ class SparseGP(StoredReadings):
         if self._derived is None and len(self.Z) == 0:  # no readings, no points: the prior
             self._derived = (np.zeros((0, 0)), np.zeros((0, 0)))
         if self._derived is None:
+            import scipy.linalg.blas  # lazy: a 0.2 s import that `bopomdp --help` skips
+            import scipy.linalg.lapack
+
             M = len(self.Z)
             LB, info = scipy.linalg.lapack.dpotrf(np.eye(M) + self._G, lower=1, clean=1)
             if info != 0:

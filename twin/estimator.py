@@ -24,7 +24,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import update as kf_update
 
 from vehicle.rotations import quat_from_rotvec, quat_multiply, quat_normalise
 
@@ -219,6 +218,8 @@ class PoseEstimator:
 
     def correct(self, measurement: PoseMeasurement) -> None:
         """Fuse a PTAM position captured at measurement.t_capture <= now."""
+        from filterpy.kalman import update as kf_update  # lazy: it imports scipy.stats, 0.3 s
+
         hist = self._history
         t_c = measurement.t_capture
         if not hist or t_c >= self.t - 0.5 * self.dt:

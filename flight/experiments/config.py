@@ -67,6 +67,9 @@ EXPERIMENT_DEFAULTS = {"terrain": "two_pits", "steps": 50, "kappa": 5.0, "terrai
 BEHAVIOUR_DEFAULTS = {"terrain": "diagonal", "steps": 35, "kappa": 5.0}
 DEFAULT_TRIALS = 50
 EXPERIMENT_LINKS = ("kinematic", "twin")
+# Here, not in executors (which uses them): the command's --help lists them without
+# importing the pools and the trial.
+EXECUTORS = ("local", "ray")
 PLANNER_NAMES = items(one_of(lambda: PLANNERS, "planner"), "planner names")
 MISSION = Rule("a MissionConfig", lambda v: isinstance(v, MissionConfig))
 

@@ -40,7 +40,7 @@ from multiprocessing import active_children, get_context
 from typing import Any, Protocol
 
 from flight.config import ConfigError, integer, one_of, optional, setting, validate
-from flight.experiments.config import ExperimentConfig
+from flight.experiments.config import EXECUTORS, ExperimentConfig
 from flight.experiments.trial import TrialResult, run_trial
 from flight.interrupt import reclaim_stop_signals
 from flight.lifeline import (
@@ -54,7 +54,6 @@ from flight.lifeline import (
 from flight.limits import MAX_RETRIES, MAX_WORKERS
 from flight.reaper import Reaper
 
-EXECUTORS = ("local", "ray")
 FAIL_ENV = "BOPOMDP_FAIL_TRIAL"
 # One BLAS/OpenMP thread per worker: no oversubscription, identical reductions everywhere.
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}

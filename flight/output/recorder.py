@@ -15,7 +15,6 @@ instead, the child sees its pipe close and still finishes the file.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import queue
 import shutil
 import sys
@@ -28,8 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from flight.lifeline import sigint_ignored
-from flight.output.rerun_logger import child_main
-from planner.sparse import SparseGP
 
 MODES = ("file", "spawn", "connect", "off")
 STATUS_POLL_S = 0.1  # how often a call looks at what the child reported
@@ -86,6 +83,11 @@ class RecorderProcess:
     recording ever took."""
 
     def __init__(self) -> None:
+        # Lazy, these two: 80 ms of `bopomdp --help`, which reads MODES from this module.
+        import multiprocessing as mp
+
+        from flight.output.rerun_logger import child_main
+
         ctx = mp.get_context("spawn")
         inbox, self.pipe = ctx.Pipe(duplex=False)
         self.status, status_end = ctx.Pipe(duplex=False)
@@ -267,6 +269,8 @@ class FlightRecorder:
         held = self._copy
         current = (held is not None and held[0] is gp and held[1] == gp.epoch
                    and gp.n >= held[2])
+        from planner.sparse import SparseGP  # lazy: as multiprocessing above
+
         sparse = isinstance(gp, SparseGP)
         if not current and sparse:
             self._call("belief_reset", "sparse", gp.statistics_copy())
