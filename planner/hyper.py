@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner import numerics
 from planner.gp import GaussianProcess
 from planner.kernels import Kernel
 
@@ -319,6 +320,7 @@ class HyperLearner:
 
     def __init__(self, config: LearningConfig, rng: np.random.Generator,
                  c0: float = 0.0) -> None:
+        numerics.load()  # now, not in the first refit's time
         self.config = config
         self.rng = rng
         self.c0 = float(c0)  # the "bayes" mean's prior centre (the configured prior mean)

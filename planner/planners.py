@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from planner import numerics
 from planner.actions import Action, ActionSet, Pose
 from planner.bo_mcts import BOMCTS, ActionBO
 from planner.gp import GaussianProcess
@@ -97,6 +98,7 @@ class _Base:
 
     def __init__(self, config: PlannerConfig, rng: np.random.Generator,
                  actions: ActionSet | None = None) -> None:
+        numerics.load()  # now, not in the first decision's planning time
         self.config = config
         self.rng = rng
         self.actions = actions or ActionSet()
