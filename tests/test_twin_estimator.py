@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import update as kf_update
 
 from twin.estimator import (
     AttitudeSensor,
@@ -23,7 +24,7 @@ G = np.array([0.0, 0.0, -9.81])
 
 
 def test_matches_filterpy_kalmanfilter_without_delay():
-    # STYLE 5: the hand-written predict and filterpy's update, against filterpy's own
+    # STYLE 5: the hand-written predict and update, against filterpy's own
     # KalmanFilter object, to 1e-12 (float rounding of the same products).
     cfg = EstimatorConfig(ptam_delay=0.0)
     est = PoseEstimator(cfg, DT)
@@ -47,6 +48,19 @@ def test_matches_filterpy_kalmanfilter_without_delay():
     x2, p2 = est._predict(est.x, est.P, np.ones(3))
     np.testing.assert_allclose(x, x2, atol=1e-15)
     np.testing.assert_allclose(p, p2, atol=1e-15)
+
+
+def test_the_written_out_update_is_filterpys_bit_for_bit():
+    # The estimator's update is filterpy.kalman.update written out (twin/estimator.py says
+    # why): the same products in the same order, so equal to the last bit, no tolerance
+    # (a seeded twin flight's files must not change with it).
+    est = PoseEstimator(EstimatorConfig(), DT)
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        a = rng.normal(0, 1, (6, 6))
+        x, p, z = rng.normal(0, 1, 6), a @ a.T + 1e-3 * np.eye(6), rng.normal(0, 1, 3)
+        want, got = kf_update(x, p, z, est.R, est.H), est._update(x, p, z)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
 
 def test_late_pose_equals_on_time_pose():
