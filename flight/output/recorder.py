@@ -31,7 +31,6 @@ from flight.lifeline import sigint_ignored
 MODES = ("file", "spawn", "connect", "off")
 STATUS_POLL_S = 0.1  # how often a call looks at what the child reported
 CLOSE_TIMEOUT_S = 60.0
-UNUSED_STOP_S = 10.0
 
 
 def viewer_executable() -> Path | None:
@@ -112,16 +111,16 @@ class RecorderProcess:
         self._sender: threading.Thread | None = None
 
     def stop(self) -> None:
-        """End the process if no recording took it (it exits on the closed pipe)."""
+        """End the process if no recording took it: killed, not waited for (it holds no
+        file yet; waiting, a refused flag took the second the child spends importing rerun
+        before it sees its pipe closed)."""
         if self.taken:
             return
         self.taken = True
         self.pipe.close()
         self.status.close()
-        self.proc.join(UNUSED_STOP_S)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join()
+        self.proc.kill()
+        self.proc.join()
 
     def open(self, config: VizConfig, altitude: float, recording_id: str | None) -> None:
         """Start the recording in the child (its answer comes with the next calls)."""
