@@ -12,6 +12,8 @@ a Ctrl-C at any moment with one line and status 130 (flight.interrupt).
 from __future__ import annotations
 
 import argparse
+import atexit
+import gc
 import os
 import re
 import sys
@@ -21,6 +23,10 @@ from typing import NoReturn
 from flight.output.console import open_closed_standard_streams
 
 open_closed_standard_streams()  # before any file is opened: none may take their numbers
+# At exit the interpreter's last garbage collections walk every object left (scipy's,
+# matplotlib's, MuJoCo's: half a second of a flight's exit); the command has closed what it
+# wrote by then (its files, run folders, the recorder joined), so they are skipped.
+atexit.register(gc.freeze)
 
 from flight.exits import EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE  # noqa: E402
 from flight.interrupt import (  # noqa: E402
