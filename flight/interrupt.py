@@ -3,8 +3,9 @@
 128 + their number (143, 129).
 
 main() in flight.cli catches KeyboardInterrupt around each command; `quiet_interrupt`
-covers what comes before it, the command's imports (numpy, scipy, MuJoCo: seconds on a
-loaded machine), where a Ctrl-C used to print the import's whole traceback. The command's
+covers what comes before it, the command's imports (numpy and the parser's modules; scipy
+and MuJoCo load later, inside the command), where a Ctrl-C used to print the import's whole
+traceback. The command's
 child processes ignore SIGINT from birth (flight.lifeline.sigint_ignored and
 ignore_ctrl_c), so theirs print nothing either.
 
