@@ -30,10 +30,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.lapack
-import scipy.optimize
 
+from planner import numerics
 from planner.gp import GaussianProcess
 from planner.kernels import Kernel
 
@@ -126,6 +124,8 @@ def neg_log_posterior(params: np.ndarray, X: np.ndarray, y: np.ndarray, template
     integrated out: the covariance is Ky + variance 1 1^T and the mean c0. fixed_mean:
     (c, s) for "fixed", "median" and (c0) "bayes".
     X (n, 2), y (n,)."""
+    import scipy.linalg.lapack  # lazy: a 0.2 s import that `bopomdp --help` skips
+
     kernel, noise = _unpack(params, template)
     n = len(y)
     K, dK = kernel.grad_theta(X)
@@ -224,6 +224,8 @@ def fit_hyperparameters(gp: GaussianProcess, priors: HyperPriors, mean: str = "g
     start = np.clip(np.concatenate([gp.kernel.theta, [math.log(max(gp.noise_var, 1e-300))]]),
                     lo, hi)
     starts = [start] + [rng.uniform(lo, hi) for _ in range(restarts)]
+    import scipy.optimize  # lazy: a 0.2 s import that `bopomdp --help` skips
+
     best, iterations = None, 0
     for x0 in starts:
         res = scipy.optimize.minimize(neg_log_posterior, x0, jac=True, method="L-BFGS-B",
@@ -318,6 +320,7 @@ class HyperLearner:
 
     def __init__(self, config: LearningConfig, rng: np.random.Generator,
                  c0: float = 0.0) -> None:
+        numerics.load()  # now, not in the first refit's time
         self.config = config
         self.rng = rng
         self.c0 = float(c0)  # the "bayes" mean's prior centre (the configured prior mean)

@@ -17,8 +17,8 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
+from planner import numerics
 from planner.actions import Action, ActionSet, Pose
 from planner.bo_mcts import BOMCTS, ActionBO
 from planner.gp import GaussianProcess
@@ -98,6 +98,7 @@ class _Base:
 
     def __init__(self, config: PlannerConfig, rng: np.random.Generator,
                  actions: ActionSet | None = None) -> None:
+        numerics.load()  # now, not in the first decision's planning time
         self.config = config
         self.rng = rng
         self.actions = actions or ActionSet()
@@ -237,11 +238,13 @@ class ContinuousMyopicPlanner(MyopicPlanner):
             found[a.turn] = a
             return -look.step(look.root, look.block((a.turn,), a.points), extend=False)[0]
 
+        import scipy.optimize  # lazy: a 0.2 s import that `bopomdp --help` skips
+
         # A refused turn scores inf; Brent's parabola through it is NaN, on which it takes a
         # golden-section step instead: what we want, so numpy's warning is not the user's.
         with np.errstate(invalid="ignore"):
-            res = minimize_scalar(negative_reward, bounds=cell, method="bounded",
-                                  options={"xatol": 1e-4})
+            res = scipy.optimize.minimize_scalar(negative_reward, bounds=cell,
+                                                 method="bounded", options={"xatol": 1e-4})
         if math.isfinite(res.fun) and -res.fun > values[best]:
             a = found[float(np.clip(res.x, lo, hi))]
             offered, values, best = offered + [a], values + [-float(res.fun)], len(offered)
