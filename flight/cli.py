@@ -311,6 +311,10 @@ def _sitl_parser(sub) -> None:
                       help=f"testing: DISTANCE_SENSOR goes {', '.join(RANGE_FAULTS)} (under "
                            f"the minimum height above ground) S sim seconds after arming, "
                            f"or once the vehicle is D m from where it armed (e.g. low@1.5m)")
+    sitl.add_argument("--param", action="append", default=None, metavar="NAME=VALUE",
+                      help="set one of the PX4 parameters it obeys at boot, as a ground "
+                           "station would (repeatable), e.g. COM_OBL_RC_ACT=0: after an "
+                           "offboard loss it hovers in POSCTL instead of landing")
     sitl.add_argument("--pilot-takeover", type=float, default=None, metavar="D",
                       help="testing: a pilot takes over (an RC switch to POSCTL, ArduPilot "
                            "LOITER) once the vehicle is D m from where it armed")

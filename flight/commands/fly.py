@@ -251,9 +251,20 @@ def flight_summary(result: MissionResult, plan: FlightPlan, link: DroneLink,
         "stop_reason": result.reason,
         "telemetry_rejected": result.telemetry_rejected,  # steps.csv's, over the flight
         "faults": [str(f) for f in plan.faults],
+        "airborne_start": airborne_start(plan, link),
         "wall_time_s": wall_time_s,
         "config": config.to_dict(),
     }
+
+
+def airborne_start(plan: FlightPlan, link: DroneLink) -> dict[str, Any] | None:
+    """How this session took back a vehicle it found in the air (a MAVLink link's
+    `airborne`: no arming, no take-off), with the steps finished before it; None when it
+    took off (or was placed) as a flight does."""
+    airborne = getattr(link, "airborne", None)
+    if airborne is None:
+        return None
+    return {"after_step": plan.resume.step if plan.resume is not None else 0, **airborne}
 
 
 PLANNING_WINDOW = 20  # steps at each end of a flight whose planning times are compared

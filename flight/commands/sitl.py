@@ -16,7 +16,31 @@ from flight.output.durable import can_write_file
 from twin.models.terrain_gen import make_terrain
 from twin.sitl.autopilot import AUTOPILOTS
 from twin.sitl.link_faults import RANGE_FAULTS, LinkFaults
+from twin.sitl.params import PARAMS
 from twin.sitl.server import serve
+
+
+def boot_params(words: list[str] | None) -> dict[str, float]:
+    """The parameters --param NAME=VALUE sets at boot, each checked as PARAM_SET is."""
+    specs = {spec.name: spec for spec in PARAMS}
+    out = {}
+    for word in words or ():
+        name, eq, text = word.partition("=")
+        spec = specs.get(name.strip())
+        if not eq or spec is None:
+            raise ConfigError(f"--param takes NAME=VALUE with NAME one of "
+                              f"{', '.join(specs)}, got {word!r}")
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not spec.accepts(value):
+            allowed = (", ".join(f"{v:g}" for v in spec.choices) if spec.choices is not None
+                       else f"{spec.low:g} to {spec.high:g}")
+            raise ConfigError(f"--param {spec.name} takes {allowed} ({spec.meaning}), got "
+                              f"{text!r}")
+        out[spec.name] = value
+    return out
 
 
 def link_faults(args: argparse.Namespace) -> LinkFaults:
@@ -74,6 +98,7 @@ def run(args: argparse.Namespace, signing_key: bytes | None) -> int:
             raise ConfigError(f"--start takes X,Y in metres, got {args.start!r}") from None
         start = (x, y)
     faults = link_faults(args)
+    params = boot_params(args.param)
     try:  # named here: the bind inside serve reported a bare "[Errno 98] ..."
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
             probe.bind((args.host, args.port))
@@ -95,6 +120,6 @@ def run(args: argparse.Namespace, signing_key: bytes | None) -> int:
 
     stats = serve(terrain, args.port, args.host, args.speed, signing_key, start, args.seed,
                   args.duration, Path(args.stats) if args.stats else None, ready=ready,
-                  faults=faults, autopilot=AUTOPILOTS[args.autopilot])
+                  faults=faults, autopilot=AUTOPILOTS[args.autopilot], params=params)
     print(f"sitl: {stats.setpoints} setpoints, {stats.bad_frames} bad frames", flush=True)
     return 0

@@ -10,7 +10,9 @@ flies the latest setpoint (twin.sitl.offboard). What is copied from PX4:
   vehicle, or an upward velocity or acceleration (mc_pos_control's want_takeoff); armed on
   the ground otherwise, the motors idle;
 - OFFBOARD is refused unless setpoints arrived within OFFBOARD_ENTRY_S; in OFFBOARD,
-  COM_OF_LOSS_T wall seconds without one hold position, and `loss_land_s` later it lands;
+  COM_OF_LOSS_T wall seconds without one hold position, and `loss_land_s` later it lands
+  (COM_OBL_RC_ACT 4; 5 stays in Hold, 0 in the pilot's position mode, hovering until a
+  client switches it back: a resumed mission takes it there);
 - auto-disarm (Commander.cpp): COM_DISARM_LAND s after landing once it has taken off since
   arming, COM_DISARM_PRFLT s after arming if it never took off (<= 0 disables either);
 - arming is refused in LAND (PX4's mode requirements); disarming in the air only forced
@@ -42,6 +44,7 @@ LANDED_S = 0.3  # ground contact, slow vertically, this long: landed
 LANDED_MAX_VZ = 0.3  # m/s, the estimate's vertical speed that still counts as landed
 AIRBORNE_S = 0.1  # no contact this long: in the air
 TAKEOFF_DONE_M = 0.1  # AUTO TAKEOFF ends this far below its altitude
+OFFBOARD_LOSS_POSITION, OFFBOARD_LOSS_LAND = 0, 4  # COM_OBL_RC_ACT's values (PX4's)
 FORCE_DISARM = 21196  # COMPONENT_ARM_DISARM param2: disarm even in the air (MAVLink's magic)
 
 
@@ -221,9 +224,14 @@ class Commander:
         q = self.quadrotor
         if (self.task == OFFBOARD and self.autopilot.offboard_needs_stream
                 and wall - self.setpoint_wall > self.params["COM_OF_LOSS_T"]):
-            # PX4 offboard loss: hold, then land.
+            # PX4 offboard loss: hold, then COM_OBL_RC_ACT's action: land (the twin's
+            # default), or stay, in Hold or in the pilot's position mode (holding, sticks
+            # centred), until a client takes it back.
             self.hold_here()
-            self.failsafe_wall = wall
+            action = int(self.params["COM_OBL_RC_ACT"])
+            if action == OFFBOARD_LOSS_POSITION:
+                self.mode = self.autopilot.pilot_mode
+            self.failsafe_wall = wall if action == OFFBOARD_LOSS_LAND else None
             self.stats.failsafes.append(("offboard_lost_hold", q.time))
         if (self.failsafe_wall is not None and self.task == HOLD
                 and wall - self.failsafe_wall > self.loss_land_s):

@@ -6,7 +6,8 @@ on connecting). The vehicle keeps the few PX4 parameters it actually obeys, each
 MAV_PARAM_TYPE_REAL32 with PX4's name, unit and default, and answers:
 - PARAM_REQUEST_LIST: every parameter as PARAM_VALUE, with its index and the count;
 - PARAM_REQUEST_READ (by name, or by index when param_index >= 0): that PARAM_VALUE;
-- PARAM_SET: the new value if it is finite and within the parameter's range, else the value
+- PARAM_SET: the new value if it is finite and within the parameter's range (one of its
+  choices, for an enumeration), else the value
   is kept; either way the reply is PARAM_VALUE with the value now held, as the protocol
   asks, so a refused set shows as a mismatch. An unknown name gets no reply (PX4's rule).
 """
@@ -19,13 +20,20 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class ParamSpec:
-    """One parameter: its PX4 name, default, inclusive range and meaning."""
+    """One parameter: its PX4 name, default, inclusive range and meaning; choices: the
+    values an enumeration takes here (None: any in the range)."""
 
     name: str
     default: float
     low: float
     high: float
     meaning: str
+    choices: tuple[float, ...] | None = None
+
+    def accepts(self, value: float) -> bool:
+        """Whether `value` may be set."""
+        return (math.isfinite(value) and self.low <= value <= self.high
+                and (self.choices is None or value in self.choices))
 
 
 # PX4's names and meanings (PX4's parameter reference); the defaults are PX4's where the
@@ -44,6 +52,12 @@ PARAMS = (
     ParamSpec("MPC_XY_VEL_MAX", 2.0, 0.5, 5.0, "horizontal velocity limit, m/s [12]"),
     ParamSpec("MPC_Z_VEL_MAX_UP", 1.0, 0.5, 3.0, "climb velocity limit, m/s [3]"),
     ParamSpec("MPC_Z_VEL_MAX_DN", 1.0, 0.5, 3.0, "descent velocity limit, m/s [1.5]"),
+    # PX4's values: 0 Position mode, 1 Altitude mode, 2 Manual, 3 Return, 4 Land, 5 Hold,
+    # 6 Terminate, 7 Disarm; the twin flies 0, 4 and 5. PX4's default 0 (the pilot's
+    # position mode) needs an RC the twin has not: it lands, as PX4 without one.
+    ParamSpec("COM_OBL_RC_ACT", 4.0, 0.0, 7.0,
+              "offboard loss action after the hold: 0 position mode (POSCTL), 4 land, 5 hold "
+              "(AUTO_LOITER) [0]", choices=(0.0, 4.0, 5.0)),
 )
 
 
@@ -77,7 +91,7 @@ class ParameterTable:
                 return []
             spec = self.specs[self._index[name]]
             value = float(msg.param_value)
-            if math.isfinite(value) and spec.low <= value <= spec.high:
+            if spec.accepts(value):
                 self.values[name] = value
             return [self._reply(name)]
         return []

@@ -27,14 +27,17 @@ def serve(terrain: Terrain, port: int, host: str = "127.0.0.1", speed: float = 1
           signing_key: bytes | None = None, start_xy: tuple[float, float] | None = None,
           seed: int = 0, duration: float | None = None, stats_path: Path | None = None,
           ready: Callable[[], None] | None = None,
-          faults: LinkFaults | None = None, autopilot: Autopilot = PX4) -> SitlStats:
+          faults: LinkFaults | None = None, autopilot: Autopilot = PX4,
+          params: dict[str, float] | None = None) -> SitlStats:
     """Run the vehicle on udpin host:port until SIGTERM/SIGHUP/SIGINT or `duration` wall s; write
-    its SitlStats as JSON to `stats_path` on exit. `ready` is called once it listens. It
+    its SitlStats as JSON to `stats_path` on exit. `ready` is called once it listens; params:
+    PX4 parameters set at boot (twin.sitl.params: checked by the caller). It
     speaks as system 1, component MAV_COMP_ID_AUTOPILOT1 (what ground stations look for)."""
     conn = open_connection(f"udpin:{host}:{port}", None, 1, mavlink.MAV_COMP_ID_AUTOPILOT1,
                            signing_key)
     vehicle = SitlVehicle(terrain, np.random.default_rng(seed), conn.mav, speed, start_xy,
                           faults=faults, autopilot=autopilot)
+    vehicle.params.values.update(params or {})
 
     # A flag, not an exception: an exception raised from the handler can land inside
     # pymavlink's receive code, whose catch-all handlers would swallow it and keep serving.

@@ -26,6 +26,7 @@ from vehicle.frames import LocalFrame
 
 STANDING_CLEARANCE_M = 0.03  # the vehicle is dropped from this far above the ground...
 SETTLE_S = 0.5  # ...and settles this long (sim s) before its local frame is fixed
+TRACK_S = 0.1  # SitlStats.track's period, sim s: 10 cm apart at 1 m/s
 
 
 @dataclass
@@ -39,7 +40,9 @@ class SitlStats:
     range_fault_wall: when the first faulted DISTANCE_SENSOR reading was sent
     (--range-fault), or None; takeover_wall: when --pilot-takeover switched the vehicle
     to its hold mode, or None; refused_setpoints: SET_POSITION_TARGET_LOCAL_NED that PX4
-    would refuse (twin.sitl.offboard); refused_missions: mission uploads refused."""
+    would refuse (twin.sitl.offboard); refused_missions: mission uploads refused; track
+    rows (wall, sim s, x, y, z true ENU m, armed 0/1, landed 0/1, custom_mode) every
+    TRACK_S of sim time: where the vehicle was and what it did, whoever flew it."""
 
     setpoints: int = 0
     setpoint_gaps_s: list = field(default_factory=list)
@@ -54,6 +57,7 @@ class SitlStats:
     takeover_wall: float | None = None
     refused_setpoints: int = 0
     refused_missions: int = 0
+    track: list = field(default_factory=list)
 
     def summary(self) -> dict:
         gaps = np.array(self.setpoint_gaps_s) if self.setpoint_gaps_s else np.zeros(1)
@@ -66,7 +70,7 @@ class SitlStats:
                     range_fault_wall=self.range_fault_wall,
                     takeover_wall=self.takeover_wall,
                     refused_setpoints=self.refused_setpoints,
-                    refused_missions=self.refused_missions)
+                    refused_missions=self.refused_missions, track=self.track)
 
 
 class SitlVehicle:
@@ -107,6 +111,7 @@ class SitlVehicle:
                                          faults or LinkFaults(), self.stats)
         self._reply = None  # the message a command asked for, sent after its ACK
         self.wall0: float | None = None
+        self._next_track = q.time
 
     @property
     def sim_time(self) -> float:
@@ -244,4 +249,13 @@ class SitlVehicle:
                and time.perf_counter() < t_stop):
             self.commander.tick(wall)
             self.telemetry.send_sim_streams()
+            if self.sim_time >= self._next_track:
+                self._track(wall)
         self.telemetry.send_wall_streams(wall)
+
+    def _track(self, wall: float) -> None:
+        c = self.commander
+        p = self.quadrotor.true_state().position
+        self.stats.track.append((wall, self.sim_time, *(float(v) for v in p), int(c.armed),
+                                 int(c.landed), c.custom_mode))
+        self._next_track += TRACK_S

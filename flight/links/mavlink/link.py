@@ -7,6 +7,10 @@ telemetry it forwards into range samples.
 Taking off: on PX4 the classic offboard take-off (PX4's offboard guide, MAVROS's offb_node):
 a setpoint at the take-off altitude streams first, then OFFBOARD, then arming lifts it off; on
 ArduPilot GUIDED, arming and NAV_TAKEOFF (param7 metres above home), then the same streams.
+A vehicle that is already in the air (a resumed flight's, after a pilot's takeover or the
+mission's death: flight.links.mavlink.airborne) is neither armed nor taken off: a hold
+where it flies streams, then OFFBOARD (GUIDED), then it climbs or descends to the mapping
+altitude and flies to the start pose.
 Each action starts at the speed the previous one's stream still has (setpoints.Spline), as
 the twin flies them. Positions are the mission's world frame; the vehicle reports them about
 its local origin (MavlinkConfig.origin). One progress line per phase: connecting, armed,
@@ -22,6 +26,7 @@ it).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing as mp
 import os
@@ -44,6 +49,7 @@ from flight.links.failsafe import (
     ModeChanged,
     range_ok,
 )
+from flight.links.mavlink.airborne import flying
 from flight.links.mavlink.clock import VehicleClock
 from flight.links.mavlink.connection import parse_link_spec
 from flight.links.mavlink.setpoints import GoTo, Hold, HoldHere, Spline, Stream
@@ -119,7 +125,8 @@ class MavlinkLink:
     (what the vehicle reported, with the rejection counts), events (worker events seen),
     link_state ("ok", "hold": link lost and holding, "landed", or "released": the
     vehicle left the mission's mode, ModeChanged), stats (the worker's
-    setpoint count and largest gap, after close()).
+    setpoint count and largest gap, after close()), airborne (None, or the mode and world
+    position, m, of a vehicle start() found in the air and took back there).
     """
 
     def __init__(self, spec: str, bounds: tuple[float, float, float, float],
@@ -144,6 +151,8 @@ class MavlinkLink:
                          " (a vehicle that requires signed commands ignores unsigned ones: "
                          "--signing-key)")
         self.altitude = 0.0
+        # Where and in which mode start() took back a vehicle already in the air, or None.
+        self.airborne: dict | None = None
         self._t_mission: float | None = None  # vehicle s at the end of start()
         self._mission_mode: int | None = None  # the custom_mode flown in, while it is watched
         self._mode_seen = False  # a heartbeat has reported it (they come at 1 Hz: late)
@@ -244,7 +253,7 @@ class MavlinkLink:
         elif self._mode_seen and self._mission_mode is not None and self.link_state == "ok":
             self.link_state = "released"
             self._inbox.put(("stop_stream",))  # and the worker's close lands nothing
-            names = px4_mode_name if self.px4 else arducopter_mode_name
+            names = self._mode_name
             raise ModeChanged(f"the vehicle left {names(self._mission_mode)} for "
                               f"{names(mode)} (a pilot took over, or its own failsafe): "
                               f"setpoints stopped, the vehicle left to it, not landed")
@@ -341,7 +350,9 @@ class MavlinkLink:
     # --- DroneLink ---------------------------------------------------------------------------
     def start(self, pose: Pose, altitude: float) -> None:
         """Arm, take off to `altitude` (world z m) in OFFBOARD (PX4) or GUIDED (ArduPilot),
-        fly to the start pose and hover there."""
+        fly to the start pose and hover there. A vehicle already in the air (a resumed
+        flight's: flight.links.mavlink.airborne) is taken back where it flies instead, with
+        no arming and no take-off, and climbs or descends to `altitude` first."""
         c = self.config
         self.altitude = float(altitude)
         target = np.array([pose.x, pose.y, self.altitude])
@@ -351,12 +362,57 @@ class MavlinkLink:
         self._wait(lambda: bool(positions), c.link_timeout,
                    f"no LOCAL_POSITION_NED from {self.spec} within {c.link_timeout:g} s")
         self._mark_span()
+        self._spline = None
+        if self._in_the_air():
+            self._take_back()
+        else:
+            self._take_off()
+        here = self.position()[1]
+        here = np.array([here[0], here[1], self.altitude])
+        self.send_stream(GoTo(here, target, pose.heading, c.speed))
+        self._wait(lambda: float(np.linalg.norm(positions[-1][1] - target)) < c.arrive_tolerance,
+                   c.link_timeout + float(np.linalg.norm(target - here)) / c.speed * 3,
+                   f"{self.spec} did not reach the start pose")
+        self._t_mission = self._vehicle_now()
+        # Watched from here to the landing, once a heartbeat has reported it (the last one
+        # may predate the switch: PX4's heartbeat comes at 1 Hz).
+        self._mission_mode = self._flown_mode()
+        self._mode_seen = False
+        self._wait_vehicle_time(self._t_mission + c.hold_time)
+        self._mark_span()
+        self._say("mapping")
+
+    def _flown_mode(self) -> int:
+        """The custom_mode the mission flies the vehicle in: OFFBOARD or GUIDED."""
+        return (px4_custom_mode("OFFBOARD") if self.px4 else arducopter_custom_mode("GUIDED"))
+
+    def _mode_name(self, custom_mode: int) -> str:
+        return (px4_mode_name if self.px4 else arducopter_mode_name)(custom_mode)
+
+    def _in_the_air(self) -> bool:
+        """Whether the vehicle flies already (flight.links.mavlink.airborne.flying): armed
+        (its heartbeat) and in the air (EXTENDED_SYS_STATE, asked for once if it has not
+        come yet; a disarmed vehicle needs none)."""
+        tel, c = self.telemetry, self.config
+        if tel.armed and tel.landed_state is None:
+            self._inbox.put(("send", "command_long", dict(
+                command=mavlink.MAV_CMD_REQUEST_MESSAGE, confirmation=0,
+                param1=mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, param2=0, param3=0,
+                param4=0, param5=0, param6=0, param7=0)))
+            with contextlib.suppress(LinkError):  # none within the timeout: flying() says
+                self._wait(lambda: tel.landed_state is not None, c.link_timeout, "")
+        return flying(tel.armed, tel.landed_state, self._mode_name(tel.custom_mode), self.px4,
+                      self.spec)
+
+    def _take_off(self) -> None:
+        """Arm and take off to the mapping altitude above where the vehicle stands."""
+        c = self.config
+        positions = self.telemetry.positions
         custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         ground = self.position()[1]
         yaw = self.telemetry.yaw()
         top = np.array([ground[0], ground[1], self.altitude])
         name = "PX4" if self.px4 else "ArduPilot"
-        self._spline = None
         if self.px4:
             # PX4 accepts OFFBOARD only once setpoints stream: stream, switch, then arm. The
             # setpoint is already the take-off altitude (offb_node's way), so the vehicle
@@ -377,21 +433,41 @@ class MavlinkLink:
                           self.altitude - float(self.frame.origin[2]), accept_in_progress=True)
         self._wait(lambda: positions and positions[-1][1][2] > self.altitude - 0.2,
                    c.link_timeout * 3, f"{self.spec} did not reach {self.altitude} m")
-        here = self.position()[1]
-        here = np.array([here[0], here[1], self.altitude])
-        self.send_stream(GoTo(here, target, pose.heading, c.speed))
-        self._wait(lambda: float(np.linalg.norm(positions[-1][1] - target)) < c.arrive_tolerance,
-                   c.link_timeout + float(np.linalg.norm(target - here)) / c.speed * 3,
-                   f"{self.spec} did not reach the start pose")
-        self._t_mission = self._vehicle_now()
-        # Watched from here to the landing, once a heartbeat has reported it (the last one
-        # may predate the switch: PX4's heartbeat comes at 1 Hz).
-        self._mission_mode = (px4_custom_mode("OFFBOARD") if self.px4
-                              else arducopter_custom_mode("GUIDED"))
-        self._mode_seen = False
-        self._wait_vehicle_time(self._t_mission + c.hold_time)
-        self._mark_span()
-        self._say("mapping")
+
+    def _take_back(self) -> None:
+        """Take a flying vehicle back where it is: a hold of its position streams, then
+        OFFBOARD (GUIDED), as PX4 asks of a switch in flight (setpoints first); then climb
+        or descend to the mapping altitude there. Nothing is sent to a vehicle outside the
+        geofence (LinkError: the pilot brings it back first). `airborne` records it."""
+        c = self.config
+        positions = self.telemetry.positions
+        here = self.position()[1].copy()
+        yaw = self.telemetry.yaw()
+        was = self._mode_name(self.telemetry.custom_mode)
+        if not bool(self.fence.contains(here)):
+            raise LinkError(f"{self.spec} is in the air at {np.round(here, 2).tolist()} m, "
+                            f"outside the geofence: bring it back inside, then resume")
+        self.send_stream(Hold(here, yaw))
+        time.sleep(OFFBOARD_PRIMING_S)
+        flown = self._flown_mode()
+        custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.px4:
+            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, *px4_mode_params("OFFBOARD"))
+        else:
+            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, flown)
+        # A pilot's switch away from here on stops the mission, as in flight.
+        self._mission_mode, self._mode_seen = flown, False
+        self.airborne = {"mode": was, "position": [float(v) for v in here]}
+        self._say(f"{'PX4' if self.px4 else 'ArduPilot'} vehicle in the air in {was} at "
+                  f"{here[2]:.2f} m: taken back in {self._mode_name(flown)}, no arming, no "
+                  f"take-off")
+        self._say(f"{'climbing' if self.altitude >= here[2] else 'descending'} to "
+                  f"{self.altitude:.2f} m")
+        top = np.array([here[0], here[1], self.altitude])
+        self.send_stream(GoTo(here, top, yaw, c.speed))
+        self._wait(lambda: abs(positions[-1][1][2] - self.altitude) < 0.2,
+                   c.link_timeout + abs(self.altitude - here[2]) / c.speed * 3,
+                   f"{self.spec} did not reach {self.altitude} m")
 
     def pose(self) -> Pose:
         """The vehicle's estimate: LOCAL_POSITION_NED and ATTITUDE's yaw, in ENU."""

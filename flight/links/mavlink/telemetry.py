@@ -42,7 +42,9 @@ class VehicleTelemetry:
     frame: the vehicle's local frame in the mission's world (positions are reported about
     its origin, the take-off point).
     Attributes: autopilot (MAV_AUTOPILOT_* of the first heartbeat, or None), system (its
-    MAVLink system id), custom_mode (the heartbeat's), armed,
+    MAVLink system id), custom_mode (the heartbeat's), armed (its base_mode's
+    MAV_MODE_FLAG_SAFETY_ARMED), landed_state (EXTENDED_SYS_STATE's MAV_LANDED_STATE_*, None
+    before one arrived),
     uses_odometry (ODOMETRY seen and consistent: it is the pose), filter (the checks, with
     their rejection counts), last_rx (wall time of the last heartbeat or accepted pose),
     positions [(vehicle s, ENU m (3,))], attitudes [(vehicle s, quaternion FLU -> ENU)],
@@ -59,6 +61,7 @@ class VehicleTelemetry:
         self.system: int | None = None
         self.custom_mode = 0
         self.armed = False
+        self.landed_state: int | None = None
         self.uses_odometry = False
         self.last_rx = wall
         self.positions: list[tuple[float, np.ndarray]] = []
@@ -93,6 +96,8 @@ class VehicleTelemetry:
                                     int(m.get("signal_quality", 0))))
         elif mtype == "COMMAND_ACK":
             self.acks.append(m)
+        elif mtype == "EXTENDED_SYS_STATE":
+            self.landed_state = int(m["landed_state"])
         elif mtype == "ODOMETRY":
             self._odometry(m, wall)
         for buf in (self.positions, self.attitudes, self.ranges):

@@ -51,7 +51,8 @@ from vehicle.frames import LocalFrame
 from vehicle.mavlink import open_connection
 
 FORWARDED = frozenset({"HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "DISTANCE_SENSOR",
-                       "COMMAND_ACK", "SYS_STATUS", "STATUSTEXT", "ODOMETRY"})
+                       "COMMAND_ACK", "SYS_STATUS", "STATUSTEXT", "ODOMETRY",
+                       "EXTENDED_SYS_STATE"})
 EVENTS = ("link_lost_hold", "link_lost_land", "link_recovered", "stream_refused_link_lost",
           "fence_refused")
 GCS_SYSTEM, GCS_COMPONENT = 255, 190  # a ground station's usual ids (QGroundControl's)

@@ -1,0 +1,243 @@
+"""A mission resumed on a vehicle that is still in the air: `bopomdp sitl` in a subprocess,
+flown over real UDP by `bopomdp fly`, stopped by a pilot's takeover or by a SIGKILL of the
+mission (its worker with it), then `bopomdp fly --resume`. Every assertion on the vehicle is
+on its own log (--stats: its commands, setpoints and track), or on the run folder.
+
+Wall times in the sitl's log are its time.monotonic(): CLOCK_MONOTONIC, shared by every
+process of the machine, so they compare with this process's clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as M  # noqa: E402
+
+from flight.cli import main  # noqa: E402
+from flight.exits import EXIT_SAFE_STOP  # noqa: E402
+from flight.links.mavlink.airborne import flying  # noqa: E402
+from flight.links.protocol import LinkError  # noqa: E402
+from tests.support import free_udp_port, sigkill_when_logged  # noqa: E402
+from twin.sitl.server import stop_vehicle  # noqa: E402
+from vehicle.mavlink import arducopter_custom_mode, px4_custom_mode  # noqa: E402
+
+STEPS = 8  # the takeover at 1.5 m comes within 4 actions, however they turn
+ARM, TAKEOFF, LAND = (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF,
+                      M.MAV_CMD_NAV_LAND)
+# What a resume in the air may command: the mode switch, a request for EXTENDED_SYS_STATE
+# (when it has not come yet: 1 Hz wall) and, at the end of the mission, the landing.
+RESUME_COMMANDS = {M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_REQUEST_MESSAGE, LAND}
+# The resume's first setpoint holds where the vehicle is: within the estimate's error
+# (centimetres) plus the drift of a hover between two 0.1 s track rows; a setpoint at the
+# mission's start pose or altitude instead would be metres off, or a take-off from the ground.
+CONTINUITY_M = 0.15
+HOVER_SIM_S = 15.0  # after a kill: 3 wall s at 5x, past the offboard-loss hold (1 s) and
+# the 2 s after which the sitl lands when COM_OBL_RC_ACT is 4; longer under load
+SILENT_S = 60.0  # no message at all for this long: the vehicle died (a hang guard only)
+
+
+@contextlib.contextmanager
+def _sitl(tmp_path, *extra: str):
+    """A sitl vehicle at 5x real time at (0, 0) on a free port; yields (link spec, stats
+    path) once it listens; its stats JSON is written when it is stopped (end of block)."""
+    port = free_udp_port()
+    stats = tmp_path / "sitl.json"
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", "sitl", "--port", str(port),
+                             "--speed", "5", "--start", "0,0", "--stats", str(stats), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("sitl: "), f"the sitl did not start: {line}"
+        yield f"mavlink://127.0.0.1:{port}", stats
+    finally:
+        assert stop_vehicle(proc), "the sitl ignored SIGTERM"
+        proc.stdout.close()
+
+
+def _argv(tmp_path, link: str) -> list[str]:
+    (tmp_path / "m.toml").write_text('planner = "random"\nstart = [0.0, 0.0, 0.0]\n')
+    return ["fly", "--link", link, "--steps", str(STEPS), "--config", str(tmp_path / "m.toml"),
+            "--rerun", "off", "--out", str(tmp_path / "run"), "--quiet", "--link-timeout", "8"]
+
+
+def _resume(tmp_path, link: str) -> int:
+    return main(["fly", "--resume", str(tmp_path / "run"), "--rerun", "off",
+                 "--link-timeout", "8", "--link", link])
+
+
+def _hovering(link: str, mode: int) -> None:
+    """Wait, as a ground station listening to the vehicle, until its heartbeat reports
+    `mode` (a custom_mode) armed and EXTENDED_SYS_STATE says it is in the air, then
+    HOVER_SIM_S more of its own time: it hovers, left alone, instead of landing."""
+    conn = mavutil.mavlink_connection(link.replace("mavlink://", "udpout:"),
+                                      source_system=255, source_component=190)
+    try:
+        seen, since, stamp = set(), None, 0
+        while since is None or stamp - since < HOVER_SIM_S * 1000:
+            conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            m = conn.recv_match(blocking=True, timeout=SILENT_S)
+            assert m is not None, "the vehicle went silent"
+            if m.get_type() == "HEARTBEAT" and m.type != M.MAV_TYPE_GCS:
+                assert m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, "it disarmed"
+                if m.custom_mode == mode:
+                    seen.add("mode")
+            elif m.get_type() == "EXTENDED_SYS_STATE":
+                assert m.landed_state != M.MAV_LANDED_STATE_LANDING, "it lands"
+                if m.landed_state == M.MAV_LANDED_STATE_IN_AIR:
+                    seen.add("air")
+            elif m.get_type() == "LOCAL_POSITION_NED":  # the vehicle's clock, ms
+                stamp = m.time_boot_ms
+                if since is None and seen == {"mode", "air"}:
+                    since = stamp
+    finally:
+        conn.close()
+
+
+def _check_vehicle(stats_path, t_between: float) -> dict:
+    """The vehicle's own log across both sessions (t_between: wall time after the first
+    session ended, before the resume): no arming or take-off after it, one flight from
+    lift-off to the final landing (armed, never landed), and the resume's first setpoint
+    where the vehicle was. Returns the log."""
+    s = json.loads(stats_path.read_text())
+    after = [c for c in s["command_log"] if c[0] > t_between]
+    assert {c[1] for c in after} <= RESUME_COMMANDS, after
+    assert not [c for c in after if c[1] in (ARM, TAKEOFF)]
+    arms = [c for c in s["command_log"] if c[1] == ARM]
+    assert len(arms) == 1 and arms[0][2] == M.MAV_RESULT_ACCEPTED  # the first session's
+    lands = [c for c in s["command_log"] if c[1] == LAND]
+    assert len(lands) == 1 and lands[0][0] > t_between  # the resumed mission's, at its end
+    track = np.array(s["track"])  # wall, sim s, x, y, z, armed, landed, custom_mode
+    flown = track[(track[:, 0] < lands[0][0]) & (track[:, 0] > t_between)]
+    assert len(flown) > 50 and np.all(flown[:, 5] == 1) and np.all(flown[:, 6] == 0)
+    # ...and from the first session's lift-off on (before t_between) too.
+    lifted = int(np.argmax(track[:, 6] == 0))
+    span = track[lifted:][track[lifted:, 0] < lands[0][0]]
+    assert np.all(span[:, 5] == 1) and np.all(span[:, 6] == 0), "it touched down between"
+    sp = np.array(s["setpoint_log"])  # wall, x, y, z, offboard
+    resumed = sp[sp[:, 0] > t_between]
+    first = resumed[0]
+    at = track[int(np.argmin(np.abs(track[:, 0] - first[0])))]
+    assert np.linalg.norm(first[1:4] - at[2:5]) < CONTINUITY_M, (first, at)
+    assert resumed[:, 4].any()  # flown in OFFBOARD (GUIDED) again
+    return s
+
+
+def _check_run(out, first_lines: list[str], first_steps: int, mode: str) -> None:
+    """The run folder: the first session's rows kept as they were, every step once in
+    steps.csv, no row twice, the mission completed, the airborne start recorded."""
+    final = (out / "observations.csv").read_text().splitlines()
+    assert final[:len(first_lines)] == first_lines  # append-only: nothing lost
+    assert len(set(final)) == len(final)  # no reading logged twice
+    with (out / "observations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    # Every DISTANCE_SENSOR message of each step's flight (25 Hz, a second or more a step).
+    assert all(sum(r["step"] == str(k) for r in rows) >= 20 for k in range(1, STEPS + 1))
+    with (out / "steps.csv").open() as fh:
+        assert [int(r["step"]) for r in csv.DictReader(fh)] == list(range(STEPS + 1))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["steps_flown"] == STEPS
+    assert summary["observations"] == sum(r["accepted"] == "1" for r in rows)
+    start = summary["airborne_start"]
+    assert start["after_step"] == first_steps and start["mode"] == mode
+    assert len(start["position"]) == 3 and start["position"][2] > 1.0  # in the air
+
+
+@pytest.mark.parametrize("autopilot, pilot_mode", [("px4", "POSCTL"), ("ardupilot", "LOITER")])
+def test_resume_after_a_pilots_takeover_continues_in_the_air(tmp_path, capsys, autopilot,
+                                                            pilot_mode):
+    """The pilot takes over 1.5 m from where the vehicle armed (the second or third action:
+    tests/test_sitl_faults.py); the mission stops, mode_changed, the vehicle hovering in the
+    pilot's mode; `fly --resume` takes it back there and finishes the mission."""
+    with _sitl(tmp_path, "--pilot-takeover", "1.5", "--autopilot", autopilot) as (link,
+                                                                                 stats):
+        assert main(_argv(tmp_path, link)) == EXIT_SAFE_STOP
+        out = tmp_path / "run"
+        stopped = json.loads((out / "summary.json").read_text())
+        assert stopped["status"] == "mode_changed" and 0 < stopped["steps_flown"] < STEPS
+        assert stopped["airborne_start"] is None  # it took off
+        first_lines = (out / "observations.csv").read_text().splitlines()
+        t_between = time.monotonic()  # its worker has exited: no frame of it comes later
+        capsys.readouterr()
+        assert _resume(tmp_path, link) == 0
+    s = _check_vehicle(stats, t_between)
+    assert s["takeover_wall"] < t_between
+    err = capsys.readouterr().err
+    flown = "OFFBOARD" if autopilot == "px4" else "GUIDED"
+    assert f"in the air in {pilot_mode} at" in err
+    assert f"taken back in {flown}, no arming, no take-off" in err
+    assert "armed in" not in err and "taking off" not in err
+    _check_run(out, first_lines, stopped["steps_flown"], pilot_mode)
+
+
+@pytest.mark.parametrize("autopilot, hover_mode", [
+    # PX4: offboard loss, then COM_OBL_RC_ACT 0: the pilot's position mode, hovering.
+    ("px4", "POSCTL"),
+    # ArduCopter: GUIDED has no offboard loss; it holds its last target, in GUIDED.
+    ("ardupilot", "GUIDED")])
+def test_resume_after_the_mission_was_killed_continues_in_the_air(tmp_path, capsys, autopilot,
+                                                                  hover_mode):
+    """The mission and its worker die at once (a SIGKILL of its process group) in step 4;
+    the autopilot's own offboard-loss behaviour leaves the vehicle hovering; `fly --resume`
+    takes it back there, flies step 4 again and finishes."""
+    custom = (px4_custom_mode(hover_mode) if autopilot == "px4"
+              else arducopter_custom_mode(hover_mode))
+    with _sitl(tmp_path, "--autopilot", autopilot, "--param", "COM_OBL_RC_ACT=0") as (link,
+                                                                                    stats):
+        out = tmp_path / "run"
+        sigkill_when_logged(_argv(tmp_path, link), out / "steps.csv", 4)  # rows 0..3
+        _hovering(link, custom)
+        t_between = time.monotonic()
+        first_lines = (out / "observations.csv").read_text().splitlines()
+        assert _resume(tmp_path, link) == 0
+    s = _check_vehicle(stats, t_between)
+    err = capsys.readouterr().err
+    assert f"in the air in {hover_mode} at" in err and "taking off" not in err
+    # The kill's offboard loss, held, never landed (then the auto-disarm after the landing).
+    failsafes = [f[0] for f in s["failsafes"]]
+    assert failsafes == (["offboard_lost_hold"] if autopilot == "px4" else []) + [
+        "auto_disarm_land"]
+    _check_run(out, first_lines, 3, hover_mode)
+
+
+@pytest.mark.parametrize("state, mode, words", [
+    (M.MAV_LANDED_STATE_LANDING, "LAND", "is landing (LAND)"),
+    (M.MAV_LANDED_STATE_IN_AIR, "RTL", "in the air in RTL"),
+    (M.MAV_LANDED_STATE_IN_AIR, "MISSION", "in the air in MISSION"),
+    (M.MAV_LANDED_STATE_TAKEOFF, "TAKEOFF", "in the air in TAKEOFF"),
+    (None, "POSCTL", "does not say whether it is in the air")])
+def test_a_flying_vehicle_is_not_taken_from_its_autopilot(state, mode, words):
+    with pytest.raises(LinkError, match=re.escape(words)):
+        flying(True, state, mode, True, "v")
+
+
+def test_a_vehicle_on_the_ground_or_held_is_told_apart():
+    on_ground = M.MAV_LANDED_STATE_ON_GROUND
+    assert not flying(False, None, "POSCTL", True, "v")  # disarmed: no landed state needed
+    assert not flying(True, on_ground, "OFFBOARD", True, "v")
+    air = M.MAV_LANDED_STATE_IN_AIR
+    assert flying(True, air, "LOITER", True, "v") and flying(True, air, "POSHOLD", False, "v")
+    with pytest.raises(LinkError):  # ArduCopter's AUTO is its mission
+        flying(True, air, "AUTO", False, "v")
+
+
+@pytest.mark.parametrize("word, says", [("NOPE=1", "NAME one of"),
+                                        ("COM_OBL_RC_ACT=3", "takes 0, 4, 5"),
+                                        ("MPC_TKO_SPEED=nan", "takes 0.3 to 3"),
+                                        ("COM_OBL_RC_ACT", "NAME=VALUE")])
+def test_a_bad_sitl_param_is_one_line(capsys, word, says):
+    assert main(["sitl", "--port", str(free_udp_port()), "--param", word]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0]
