@@ -20,12 +20,14 @@ AUTOPILOT_VERSION, HOME_POSITION and EXTENDED_SYS_STATE, REQUEST_AUTOPILOT_CAPAB
 SET_MESSAGE_INTERVAL and GET_MESSAGE_INTERVAL for the telemetry streams (the heartbeat stays
 at 1 Hz); SET_MODE; every command is answered with COMMAND_ACK (unknown ones
 MAV_RESULT_UNSUPPORTED), a requested message follows its ACK. HOME_POSITION is local only
-(no GPS). The parameter protocol for MIS_TAKEOFF_ALT, COM_OF_LOSS_T and MPC_LAND_SPEED; the
+(no GPS). The parameter protocol for the PX4 parameters it obeys (twin.sitl.params); the
 mission protocol's download and clear (no mission is held; uploads are refused). These are
 what MAVSDK asks for on connecting and to fly (README: examples/mavsdk_fly.py).
 SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) with PX4's offboard rules: OFFBOARD is
 refused unless setpoints arrived within the last 0.5 s; in OFFBOARD, COM_OF_LOSS_T (1 s
-wall) without one holds position (AUTO_LOITER), and `loss_land_s` later it lands. Between
+wall) without one holds position (AUTO_LOITER), and `loss_land_s` later it lands
+(COM_OBL_RC_ACT 4; 0 hovers in POSCTL instead, 5 in AUTO_LOITER, until a client takes it
+back: a resumed mission finds it in the air). Between
 setpoints the position is extrapolated with the setpoint's velocity and acceleration (the
 link streams at 30 Hz wall; at --speed 5 that is every 0.17 s of sim time).
 The server listens on udpin HOST:PORT and answers whoever sends to it (pymavlink's udpin),
