@@ -224,7 +224,9 @@ def _fly_parser(sub) -> None:
                      help="continue the interrupted flight in RUN_DIR (its run.json, "
                           "steps.csv and observations.csv) to its total number of steps, "
                           "writing what an uninterrupted flight would have; mission flags, "
-                          "--config, --link and --fault must equal the recorded ones")
+                          "--config, --link and --fault must equal the recorded ones; a "
+                          "MAVLink vehicle still in the air is taken back there, not armed "
+                          "or taken off again")
 
 
 def _experiment_parser(sub) -> None:

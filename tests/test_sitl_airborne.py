@@ -30,7 +30,9 @@ from flight.cli import main  # noqa: E402
 from flight.exits import EXIT_SAFE_STOP  # noqa: E402
 from flight.links.mavlink.airborne import flying  # noqa: E402
 from flight.links.protocol import LinkError  # noqa: E402
+from flight.mission.streams import terrain_stream  # noqa: E402
 from tests.support import free_udp_port, sigkill_when_logged  # noqa: E402
+from twin.models.terrain_gen import make_terrain  # noqa: E402
 from twin.sitl.server import stop_vehicle  # noqa: E402
 from vehicle.mavlink import arducopter_custom_mode, px4_custom_mode  # noqa: E402
 
@@ -46,6 +48,15 @@ RESUME_COMMANDS = {M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_REQUEST_MESSAGE, LAND}
 CONTINUITY_M = 0.15
 HOVER_SIM_S = 15.0  # after a kill: 3 wall s at 5x, past the offboard-loss hold (1 s) and
 # the 2 s after which the sitl lands when COM_OBL_RC_ACT is 4; longer under load
+POSITION_ONLY = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                 | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE | M.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                 | M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                 | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+                 | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+# The vehicle's local origin in the world: the ground where it stands, at (0, 0) (the
+# link's mavlink_origin, as the fly command takes it).
+ORIGIN_Z = float(make_terrain("hills", terrain_stream(0)).height(np.zeros((1, 2)))[0])
+ALTITUDE = 3.0  # the mission's (MissionConfig's default)
 SILENT_S = 60.0  # no message at all for this long: the vehicle died (a hang guard only)
 
 
@@ -78,10 +89,12 @@ def _resume(tmp_path, link: str) -> int:
                  "--link-timeout", "8", "--link", link])
 
 
-def _hovering(link: str, mode: int) -> None:
+def _hovering(link: str, mode: int, lower_m: float = 0.0) -> float:
     """Wait, as a ground station listening to the vehicle, until its heartbeat reports
     `mode` (a custom_mode) armed and EXTENDED_SYS_STATE says it is in the air, then
-    HOVER_SIM_S more of its own time: it hovers, left alone, instead of landing."""
+    HOVER_SIM_S more of its own time: it hovers, left alone, instead of landing. Then, with
+    `lower_m`, fly it that much lower, as a ground station flies ArduCopter in GUIDED (a
+    position setpoint). Returns the height it hovers at, world z m."""
     conn = mavutil.mavlink_connection(link.replace("mavlink://", "udpout:"),
                                       source_system=255, source_component=190)
     try:
@@ -99,9 +112,20 @@ def _hovering(link: str, mode: int) -> None:
                 if m.landed_state == M.MAV_LANDED_STATE_IN_AIR:
                     seen.add("air")
             elif m.get_type() == "LOCAL_POSITION_NED":  # the vehicle's clock, ms
-                stamp = m.time_boot_ms
+                stamp, here = m.time_boot_ms, m
                 if since is None and seen == {"mode", "air"}:
                     since = stamp
+        if lower_m:
+            z = here.z + lower_m  # NED: down is +z
+            t_end = here.time_boot_ms + 30_000  # 0.6 m at MPC_Z_VEL_MAX_DN 1 m/s: ~1 s
+            while abs(here.z - z) > 0.05:
+                conn.mav.set_position_target_local_ned_send(
+                    here.time_boot_ms, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY, here.x,
+                    here.y, z, 0, 0, 0, 0, 0, 0, 0, 0)
+                here = conn.recv_match(type="LOCAL_POSITION_NED", blocking=True,
+                                       timeout=SILENT_S)
+                assert here is not None and here.time_boot_ms < t_end, "it did not descend"
+        return -here.z + ORIGIN_Z
     finally:
         conn.close()
 
@@ -182,23 +206,25 @@ def test_resume_after_a_pilots_takeover_continues_in_the_air(tmp_path, capsys, a
     _check_run(out, first_lines, stopped["steps_flown"], pilot_mode)
 
 
-@pytest.mark.parametrize("autopilot, hover_mode", [
+@pytest.mark.parametrize("autopilot, hover_mode, lower_m", [
     # PX4: offboard loss, then COM_OBL_RC_ACT 0: the pilot's position mode, hovering.
-    ("px4", "POSCTL"),
-    # ArduCopter: GUIDED has no offboard loss; it holds its last target, in GUIDED.
-    ("ardupilot", "GUIDED")])
+    ("px4", "POSCTL", 0.0),
+    # ArduCopter: GUIDED has no offboard loss; it holds its last target, in GUIDED; and a
+    # ground station then flies it 0.6 m lower, so that the resume climbs back first.
+    ("ardupilot", "GUIDED", 0.6)])
 def test_resume_after_the_mission_was_killed_continues_in_the_air(tmp_path, capsys, autopilot,
-                                                                  hover_mode):
+                                                                  hover_mode, lower_m):
     """The mission and its worker die at once (a SIGKILL of its process group) in step 4;
     the autopilot's own offboard-loss behaviour leaves the vehicle hovering; `fly --resume`
-    takes it back there, flies step 4 again and finishes."""
+    takes it back there (climbing back to the mission's altitude before it flies on), flies
+    step 4 again and finishes."""
     custom = (px4_custom_mode(hover_mode) if autopilot == "px4"
               else arducopter_custom_mode(hover_mode))
     with _sitl(tmp_path, "--autopilot", autopilot, "--param", "COM_OBL_RC_ACT=0") as (link,
                                                                                     stats):
         out = tmp_path / "run"
         sigkill_when_logged(_argv(tmp_path, link), out / "steps.csv", 4)  # rows 0..3
-        _hovering(link, custom)
+        height = _hovering(link, custom, lower_m)
         t_between = time.monotonic()
         first_lines = (out / "observations.csv").read_text().splitlines()
         assert _resume(tmp_path, link) == 0
@@ -210,6 +236,16 @@ def test_resume_after_the_mission_was_killed_continues_in_the_air(tmp_path, caps
     assert failsafes == (["offboard_lost_hold"] if autopilot == "px4" else []) + [
         "auto_disarm_land"]
     _check_run(out, first_lines, 3, hover_mode)
+    # Taken back at the height it hovered at (the mission's, or 0.6 m lower: 0.1 m for the
+    # hover's drift and the estimate), then up to the mission's altitude where it was
+    # before it moves on: 0.2 m is the link's arrival band, 0.3 m a hover's drift.
+    start = json.loads((tmp_path / "run" / "summary.json").read_text())["airborne_start"]
+    assert abs(start["position"][2] - height) < 0.1
+    assert abs(height - (ALTITUDE - lower_m)) < 0.1
+    track = np.array(s["track"])
+    after = track[track[:, 0] > t_between]
+    moved = np.hypot(*(after[:, 2:4] - np.array(start["position"][:2])).T) > 0.3
+    assert moved.any() and after[int(np.argmax(moved)), 4] > ALTITUDE - 0.25
 
 
 @pytest.mark.parametrize("state, mode, words", [
