@@ -139,10 +139,12 @@ def _check_vehicle(stats_path, t_between: float) -> dict:
     after = [c for c in s["command_log"] if c[0] > t_between]
     assert {c[1] for c in after} <= RESUME_COMMANDS, after
     assert not [c for c in after if c[1] in (ARM, TAKEOFF)]
+    # Armed by the first session alone (a command is re-sent when its ack is late: each
+    # attempt is logged), and landed by the resumed one alone, at its end.
     arms = [c for c in s["command_log"] if c[1] == ARM]
-    assert len(arms) == 1 and arms[0][2] == M.MAV_RESULT_ACCEPTED  # the first session's
+    assert arms and arms[-1][0] < t_between and arms[-1][2] == M.MAV_RESULT_ACCEPTED
     lands = [c for c in s["command_log"] if c[1] == LAND]
-    assert len(lands) == 1 and lands[0][0] > t_between  # the resumed mission's, at its end
+    assert lands and lands[0][0] > t_between
     track = np.array(s["track"])  # wall, sim s, x, y, z, armed, landed, custom_mode
     flown = track[(track[:, 0] < lands[0][0]) & (track[:, 0] > t_between)]
     assert len(flown) > 50 and np.all(flown[:, 5] == 1) and np.all(flown[:, 6] == 0)
