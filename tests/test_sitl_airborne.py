@@ -279,3 +279,77 @@ def test_a_bad_sitl_param_is_one_line(capsys, word, says):
     assert main(["sitl", "--port", str(free_udp_port()), "--param", word]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and says in err[0]
+
+
+def _ground_station_flies(link: str, east_m: float) -> None:
+    """As a ground station: switch the (ArduCopter) vehicle to GUIDED, fly it to east_m m
+    east of its origin (world x; its local frame is NED: east is y) at its height, and leave
+    it hovering in LOITER. Every wait is bounded in the vehicle's time."""
+    conn = mavutil.mavlink_connection(link.replace("mavlink://", "udpout:"),
+                                      source_system=255, source_component=190)
+
+    def recv(mtype: str):
+        m = conn.recv_match(type=mtype, blocking=True, timeout=SILENT_S)
+        assert m is not None, "the vehicle went silent"
+        return m
+
+    def set_mode(name: str) -> None:
+        conn.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                   M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                   arducopter_custom_mode(name), 0, 0, 0, 0, 0)
+        while (ack := recv("COMMAND_ACK")).command != M.MAV_CMD_DO_SET_MODE:
+            pass
+        assert ack.result == M.MAV_RESULT_ACCEPTED
+
+    try:
+        conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        here = recv("LOCAL_POSITION_NED")  # the vehicle answers the heartbeat's sender
+        set_mode("GUIDED")
+        t_end = here.time_boot_ms + 60_000  # 6 m at MPC_XY_VEL_MAX 2 m/s: ~3 s
+        z = here.z
+        while abs(here.y - east_m) > 0.1 or abs(here.x) > 0.1:
+            conn.mav.set_position_target_local_ned_send(
+                here.time_boot_ms, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY, 0.0, east_m, z,
+                0, 0, 0, 0, 0, 0, 0, 0)
+            here = recv("LOCAL_POSITION_NED")
+            assert here.time_boot_ms < t_end, "it did not get there"
+        set_mode("LOITER")
+    finally:
+        conn.close()
+
+
+def test_a_vehicle_outside_the_geofence_is_not_taken_back_until_it_is_inside(tmp_path,
+                                                                            capsys):
+    """After the takeover the pilot (a ground station here) flies the vehicle outside the
+    mapped area's geofence (the 10 m hills grown by 1 m: |x| <= 6 m) and leaves it in
+    LOITER: the resume refuses, one line, sending the vehicle nothing and writing nothing;
+    flown back inside, the same resume goes on."""
+    with _sitl(tmp_path, "--pilot-takeover", "1.5", "--autopilot", "ardupilot") as (link,
+                                                                                   stats):
+        assert main(_argv(tmp_path, link)) == EXIT_SAFE_STOP
+        out = tmp_path / "run"
+        files = [p for p in out.iterdir() if p.is_file() and p.name != ".lock"]
+        before = {p.name: p.read_bytes() for p in files}
+        _ground_station_flies(link, 6.5)
+        t_refused = time.monotonic()
+        capsys.readouterr()
+        assert main(["fly", "--resume", str(out), "--rerun", "off", "--quiet",
+                     "--link-timeout", "8", "--link", link]) == 2
+        t_after = time.monotonic()
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "outside the geofence" in err[0], err
+        assert {p.name: p.read_bytes() for p in files} == before
+        assert sorted(p.name for p in out.iterdir() if p.name != ".lock") == sorted(before)
+        _ground_station_flies(link, 2.0)
+        t_between = time.monotonic()
+        assert _resume(tmp_path, link) == 0
+    s = json.loads(stats.read_text())
+    window = [c for c in s["command_log"] if t_refused < c[0] < t_after]
+    assert {c[1] for c in window} <= {M.MAV_CMD_REQUEST_MESSAGE}  # nothing to fly it
+    sp = np.array(s["setpoint_log"])
+    assert not np.any((sp[:, 0] > t_refused) & (sp[:, 0] < t_after))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["steps_flown"] == STEPS
+    assert summary["airborne_start"]["mode"] == "LOITER"
+    assert abs(summary["airborne_start"]["position"][0] - 2.0) < 0.15  # where it was flown
+    _check_vehicle(stats, t_between)
