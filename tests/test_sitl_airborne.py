@@ -239,15 +239,21 @@ def test_resume_after_the_mission_was_killed_continues_in_the_air(tmp_path, caps
         "auto_disarm_land"]
     _check_run(out, first_lines, 3, hover_mode)
     # Taken back at the height it hovered at (the mission's, or 0.6 m lower: 0.1 m for the
-    # hover's drift and the estimate), then up to the mission's altitude where it was
-    # before it moves on: 0.2 m is the link's arrival band, 0.3 m a hover's drift.
+    # hover's drift and the estimate), then straight up (or down) to the mission's altitude
+    # where it was before it moves on: every setpoint away from the first one's x, y is at
+    # one altitude (1e-4 m: the float32 fields of the message; the climb's x, y are the
+    # same floats sent again, a diagonal climb's would move), the mission's: 0.01 m for the
+    # vehicle's log being in its own world, whose origin rests 6 mm above the ground the
+    # link takes it to be on (flight.commands.fly.mavlink_origin).
     start = json.loads((tmp_path / "run" / "summary.json").read_text())["airborne_start"]
     assert abs(start["position"][2] - height) < 0.1
     assert abs(height - (ALTITUDE - lower_m)) < 0.1
-    track = np.array(s["track"])
-    after = track[track[:, 0] > t_between]
-    moved = np.hypot(*(after[:, 2:4] - np.array(start["position"][:2])).T) > 0.3
-    assert moved.any() and after[int(np.argmax(moved)), 4] > ALTITUDE - 0.25
+    sp = np.array(s["setpoint_log"])
+    resumed = sp[sp[:, 0] > t_between]
+    away = np.hypot(*(resumed[:, 1:3] - resumed[0, 1:3]).T) > 1e-4
+    assert away.any() and np.ptp(resumed[away, 3]) < 1e-4
+    assert abs(resumed[away, 3][0] - ALTITUDE) < 0.01
+    assert abs(resumed[0, 3] - height) < 0.1  # the first held where it was
 
 
 @pytest.mark.parametrize("state, mode, words", [
