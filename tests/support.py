@@ -92,6 +92,27 @@ def sitl_vehicle(*args: str) -> Iterator[tuple[int, subprocess.Popen]]:
     assert stopped, "the sitl vehicle ignored SIGTERM (killed)"
 
 
+@contextlib.contextmanager
+def sitl_with_stats(tmp_path: Path, *extra: str) -> Iterator[tuple[str, Path]]:
+    """A sitl vehicle at 5x real time at (0, 0) on a free port; yields (link spec, stats
+    path) once it listens (its first output line says so: its start-up, seconds on a loaded
+    machine, is not the vehicle's silence). The stats JSON is written when it is stopped
+    (SIGTERM, checked) at the end of the block."""
+    port = free_udp_port()
+    stats = tmp_path / f"sitl-{port}.json"
+    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", "sitl", "--port", str(port),
+                             "--speed", "5", "--start", "0,0", "--stats", str(stats), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("sitl: "), f"the sitl did not start: {line}"
+        yield f"mavlink://127.0.0.1:{port}", stats
+    finally:
+        stopped = stop_vehicle(proc)
+        proc.stdout.close()
+    assert stopped, "the sitl ignored SIGTERM (killed)"
+
+
 # `bopomdp` in a child process under resource limits: a file-size cap stands in for a full
 # disk (SIGXFSZ ignored, so a write past it fails with EFBIG as on a full disk, instead of
 # killing the process), an address-space cap for a small machine.

@@ -9,13 +9,10 @@ process of the machine, so they compare with this process's clock.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import os
 import re
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -31,9 +28,8 @@ from flight.exits import EXIT_SAFE_STOP  # noqa: E402
 from flight.links.mavlink.airborne import flying  # noqa: E402
 from flight.links.protocol import LinkError  # noqa: E402
 from flight.mission.streams import terrain_stream  # noqa: E402
-from tests.support import free_udp_port, sigkill_when_logged  # noqa: E402
+from tests.support import free_udp_port, sigkill_when_logged, sitl_with_stats  # noqa: E402
 from twin.models.terrain_gen import make_terrain  # noqa: E402
-from twin.sitl.server import stop_vehicle  # noqa: E402
 from vehicle.mavlink import arducopter_custom_mode, px4_custom_mode  # noqa: E402
 
 STEPS = 8  # the takeover at 1.5 m comes within 4 actions, however they turn
@@ -58,24 +54,6 @@ POSITION_ONLY = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMA
 ORIGIN_Z = float(make_terrain("hills", terrain_stream(0)).height(np.zeros((1, 2)))[0])
 ALTITUDE = 3.0  # the mission's (MissionConfig's default)
 SILENT_S = 60.0  # no message at all for this long: the vehicle died (a hang guard only)
-
-
-@contextlib.contextmanager
-def _sitl(tmp_path, *extra: str):
-    """A sitl vehicle at 5x real time at (0, 0) on a free port; yields (link spec, stats
-    path) once it listens; its stats JSON is written when it is stopped (end of block)."""
-    port = free_udp_port()
-    stats = tmp_path / "sitl.json"
-    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", "sitl", "--port", str(port),
-                             "--speed", "5", "--start", "0,0", "--stats", str(stats), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line.startswith("sitl: "), f"the sitl did not start: {line}"
-        yield f"mavlink://127.0.0.1:{port}", stats
-    finally:
-        assert stop_vehicle(proc), "the sitl ignored SIGTERM"
-        proc.stdout.close()
 
 
 def _argv(tmp_path, link: str) -> list[str]:
@@ -187,8 +165,8 @@ def test_resume_after_a_pilots_takeover_continues_in_the_air(tmp_path, capsys, a
     """The pilot takes over 1.5 m from where the vehicle armed (the second or third action:
     tests/test_sitl_faults.py); the mission stops, mode_changed, the vehicle hovering in the
     pilot's mode; `fly --resume` takes it back there and finishes the mission."""
-    with _sitl(tmp_path, "--pilot-takeover", "1.5", "--autopilot", autopilot) as (link,
-                                                                                 stats):
+    with sitl_with_stats(tmp_path, "--pilot-takeover", "1.5", "--autopilot", autopilot) as (
+            link, stats):
         assert main(_argv(tmp_path, link)) == EXIT_SAFE_STOP
         out = tmp_path / "run"
         stopped = json.loads((out / "summary.json").read_text())
@@ -222,8 +200,8 @@ def test_resume_after_the_mission_was_killed_continues_in_the_air(tmp_path, caps
     step 4 again and finishes."""
     custom = (px4_custom_mode(hover_mode) if autopilot == "px4"
               else arducopter_custom_mode(hover_mode))
-    with _sitl(tmp_path, "--autopilot", autopilot, "--param", "COM_OBL_RC_ACT=0") as (link,
-                                                                                    stats):
+    with sitl_with_stats(tmp_path, "--autopilot", autopilot, "--param", "COM_OBL_RC_ACT=0") as (
+            link, stats):
         out = tmp_path / "run"
         sigkill_when_logged(_argv(tmp_path, link), out / "steps.csv", 4)  # rows 0..3
         height = _hovering(link, custom, lower_m)
@@ -330,8 +308,8 @@ def test_a_vehicle_outside_the_geofence_is_not_taken_back_until_it_is_inside(tmp
     mapped area's geofence (the 10 m hills grown by 1 m: |x| <= 6 m) and leaves it in
     LOITER: the resume refuses, one line, sending the vehicle nothing and writing nothing;
     flown back inside, the same resume goes on."""
-    with _sitl(tmp_path, "--pilot-takeover", "1.5", "--autopilot", "ardupilot") as (link,
-                                                                                   stats):
+    with sitl_with_stats(tmp_path, "--pilot-takeover", "1.5", "--autopilot", "ardupilot") as (
+            link, stats):
         assert main(_argv(tmp_path, link)) == EXIT_SAFE_STOP
         out = tmp_path / "run"
         files = [p for p in out.iterdir() if p.is_file() and p.name != ".lock"]

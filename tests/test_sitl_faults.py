@@ -8,12 +8,9 @@ shared by every process of the machine, so they compare with this process's cloc
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import os
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -28,9 +25,8 @@ from flight.links.mavlink.link import MavlinkConfig, MavlinkLink  # noqa: E402
 from flight.links.mavlink.setpoints import GoTo  # noqa: E402
 from flight.links.protocol import LinkError  # noqa: E402
 from planner.actions import ActionSet, Pose  # noqa: E402
-from tests.support import free_udp_port  # noqa: E402
+from tests.support import sitl_with_stats  # noqa: E402
 from twin.sitl.link_faults import LOW_RANGE_M, LinkFaults  # noqa: E402
-from twin.sitl.server import stop_vehicle  # noqa: E402
 
 FS = FailsafeConfig()  # the limits the CLI's link flies with
 HB_PERIOD_S = 1.0  # the sitl's heartbeat period (wall)
@@ -41,26 +37,6 @@ LATE_S = 3.0  # how late a reaction may come when the machine is loaded: the lin
 # the sitl's processes can be descheduled for whole seconds on a busy 2-core CI (measured
 # reactions when idle: ~25 ms for the low reading, ~50 ms for the heartbeat deadline). A
 # reaction *early* is a bug at any load and is bounded tightly.
-
-
-@contextlib.contextmanager
-def _sitl(tmp_path, *extra: str):
-    """A sitl vehicle at 5x real time on a free port; yields (link spec, stats path) once
-    the vehicle listens (its first output line says so: its start-up, seconds on a loaded
-    machine, is not the vehicle's silence). The stats JSON is written when the process is
-    terminated (end of the block)."""
-    port = free_udp_port()
-    stats = tmp_path / f"sitl-{port}.json"
-    proc = subprocess.Popen([sys.executable, "-m", "flight.cli", "sitl", "--port", str(port),
-                             "--speed", "5", "--start", "0,0", "--stats", str(stats), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line.startswith("sitl: "), f"the sitl did not start: {line}"
-        yield f"mavlink://127.0.0.1:{port}", stats
-    finally:
-        stop_vehicle(proc)
-        proc.stdout.close()
 
 
 def _fly(tmp_path, link: str, steps: int, *extra: str) -> tuple[int, dict]:
@@ -75,7 +51,7 @@ def _fly(tmp_path, link: str, steps: int, *extra: str) -> tuple[int, dict]:
 
 
 def test_heartbeat_stops_mission_holds_then_lands_within_deadline(tmp_path, capsys):
-    with _sitl(tmp_path, "--stop-heartbeat-after", "3") as (link, stats_path):
+    with sitl_with_stats(tmp_path, "--stop-heartbeat-after", "3") as (link, stats_path):
         rc, summary = _fly(tmp_path, link, 40)  # 40 actions take ~15 s: cut short at ~3 s
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == EXIT_SAFE_STOP
@@ -103,7 +79,7 @@ def test_heartbeat_stops_mission_holds_then_lands_within_deadline(tmp_path, caps
 
 
 def test_geofence_breach_is_refused_and_nothing_outside_is_sent(tmp_path):
-    with _sitl(tmp_path) as (spec, stats_path):
+    with sitl_with_stats(tmp_path) as (spec, stats_path):
         link = MavlinkLink(spec, (-2.0, 2.0, -2.0, 2.0), MavlinkConfig(link_timeout=8.0))
         fence = link.fence  # the area grown by 1 m: |x|, |y| <= 3 m, z in [-1, 20] m
         try:
@@ -142,7 +118,7 @@ def test_distance_sensor_fault_is_rejected_and_counted(tmp_path, fault, reason):
     # tightest turn, 60 degrees, lie on a circle 1.91 m across, 1.65 m from the start after
     # two), and the fifth sees nothing else. A time would count the hover while the client
     # plans, five-fold at --speed 5 on a loaded machine: a 6 s fault once fell in step 1.
-    with _sitl(tmp_path, "--range-fault", f"{fault}@1.5m") as (link, _):
+    with sitl_with_stats(tmp_path, "--range-fault", f"{fault}@1.5m") as (link, _):
         rc, summary = _fly(tmp_path, link, 5)
     assert rc == 0 and summary["status"] == "completed"
     counts = summary["telemetry_rejected"]
@@ -170,8 +146,8 @@ def test_a_pilots_takeover_stops_the_mission_and_leaves_the_vehicle_to_the_pilot
     # the second or third action: see the range-fault test). The mission must stop and send
     # nothing more: no setpoint, no hold of its own, no NAV_LAND (which would take the
     # vehicle back from the pilot), whatever its failsafes would do otherwise.
-    with _sitl(tmp_path, "--pilot-takeover", "1.5", "--autopilot", autopilot) as (link,
-                                                                                 stats_path):
+    with sitl_with_stats(tmp_path, "--pilot-takeover", "1.5", "--autopilot", autopilot) as (
+            link, stats_path):
         rc, summary = _fly(tmp_path, link, 40)
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == EXIT_SAFE_STOP
@@ -208,7 +184,7 @@ def test_a_range_fault_starts_at_its_time_or_its_distance_and_stays():
 def test_signed_flight_works_and_unsigned_sender_is_ignored(tmp_path):
     key = tmp_path / "key.txt"
     key.write_text("test passphrase\n")
-    with _sitl(tmp_path, "--signing-key", str(key)) as (spec, stats_path):
+    with sitl_with_stats(tmp_path, "--signing-key", str(key)) as (spec, stats_path):
         rc, summary = _fly(tmp_path, spec, 2, "--signing-key", str(key))
         t_signed_done = time.monotonic()
         # Then an unsigned GCS to the same (running, answering) vehicle: refused.
@@ -231,7 +207,7 @@ def test_signed_flight_works_and_unsigned_sender_is_ignored(tmp_path):
 def test_signed_link_ignores_an_unsigned_vehicle(tmp_path):
     key = tmp_path / "key.bin"
     key.write_bytes(bytes(range(32)))
-    with _sitl(tmp_path) as (spec, _):
+    with sitl_with_stats(tmp_path) as (spec, _):
         link = None
         # It gives up after its own link_timeout (the message names it), not at a wall-clock
         # bound of this test's.
@@ -263,7 +239,7 @@ def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys)
     # test_distance_sensor_fault_is_rejected_and_counted) the rangefinder reads 0.15 m,
     # under the 0.3 m minimum height: take-off, the hold and the first action fly clean,
     # and the fault meets it flying.
-    with _sitl(tmp_path, "--range-fault", "low@1.5m") as (link, stats_path):
+    with sitl_with_stats(tmp_path, "--range-fault", "low@1.5m") as (link, stats_path):
         rc, summary = _fly(tmp_path, link, 40)  # ~15 s of actions, cut short in the 2nd or 3rd
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == EXIT_SAFE_STOP
