@@ -153,3 +153,20 @@ def test_a_sweeps_cell_is_compared_and_its_root_refused(runs, tmp_path, capsys):
     # The sweep's cell flies the same trials: bit for bit the same flights.
     assert doc["paired"]["n"] == 5 and doc["differ"] == {}
     assert doc["paired"]["rmse_diff"]["mean"] == 0.0
+
+
+def test_a_terrain_file_changed_between_the_runs_is_refused(tmp_path, capsys):
+    """Two runs over one height-map path pair only if the file is the same: config.json
+    records its SHA-256, and a map rewritten between the runs flies other trials."""
+    heights = tmp_path / "map.npy"
+    np.save(heights, np.outer(np.linspace(0, 1, 20), np.ones(20)))
+    argv = [*BASE, "--planners", "myopic", "--terrain", str(heights), "--terrain-size",
+            "10x10"]
+    assert main([*argv, "--out", str(tmp_path / "first")]) == 0
+    np.save(heights, np.outer(np.ones(20), np.linspace(0, 1, 20)))  # the slope turned
+    assert main([*argv, "--out", str(tmp_path / "second")]) == 0
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "first"), "myopic", str(tmp_path / "second"),
+                 "myopic"]) == 2
+    err = capsys.readouterr().err
+    assert "the terrain file" in err and "SHA-256 differs" in err, err
