@@ -311,8 +311,10 @@ def test_a_disk_turned_read_only_mid_flight_is_the_full_disk_failsafe(tmp_path, 
     line = _one_line(err)
     # The kernel's remount meets the flight's next write as EROFS, or (the journal aborted
     # under an open file) its fsync as EIO: which one depends on where the flight was.
-    assert "failsafe disk_full" in line, line
-    assert "Read-only file system (EROFS)" in line or "Input/output error (EIO)" in line, line
+    # Its failsafe is named for what refused: not disk_full (nothing to delete would help).
+    assert (("failsafe disk_read_only" in line and "Read-only file system (EROFS)" in line)
+            or ("failsafe disk_error" in line and "Input/output error (EIO)" in line)), line
+    assert "disk_full" not in line and "full disk" not in line, line
     assert "landed" in line and "kept" in line and "once the disk takes writes again" in line
     # Every row written before is whole, and --resume of a copy on a good disk flies the
     # rest: the uninterrupted flight's files.

@@ -49,6 +49,8 @@ from flight.mission.streams import learning_stream, mission_streams, planner_ind
 from flight.output import pictures
 from flight.output.durable import (
     DISK_REFUSED_ERRNOS,
+    DISK_STATUS_NAMES,
+    disk_status,
     disk_words,
     os_error_text,
     refused_errno,
@@ -74,7 +76,7 @@ FLY_FILES = (OBSERVATIONS_FILE, STEPS_FILE, RUN_INFO, SUMMARY, RECONSTRUCTION, B
 LINK_KINDS = ("kinematic", "twin")  # besides MAVLink addresses
 DEFAULT_LINK = "twin"
 FAILSAFE_STATUSES = ("link_lost", "low_altitude", "geofence_breach", "mode_changed",
-                     "disk_full")
+                     *DISK_STATUS_NAMES)
 DEFAULT_LINK_TIMEOUT_S = 10.0
 
 
@@ -443,10 +445,10 @@ def _exit_status(result: MissionResult, out: Path, refused: dict[str, str],
             cause = f"failsafe {result.status}: {result.reason}"
         else:
             name, error = next(iter(refused.items()))
-            cause = f"failsafe disk_full: writing {name}: {error}"
+            cause = f"failsafe {disk_status(refused_errno(error))}: writing {name}: {error}"
         when = disk_words(refused_errno(cause))[1]
         resume = (f"; resume with --resume {out} {when}"
-                  if result.status == "disk_full" or refused else "")
+                  if result.status in DISK_STATUS_NAMES or refused else "")
         # link_lost says it already; mode_changed's vehicle is not ours to land
         landed = "" if cause.endswith("landed") or result.status == "mode_changed" else \
             "; landed"

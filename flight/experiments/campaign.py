@@ -15,7 +15,6 @@ its case (case_folder).
 
 from __future__ import annotations
 
-import errno
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -32,7 +31,7 @@ from flight.mission.config import MissionConfig
 from flight.mission.defence import DefenceConfig
 from flight.mission.loop import OBSERVATIONS_FILE, STEPS_FILE, run_mission
 from flight.mission.streams import learning_stream, mission_streams, planner_index
-from flight.output.durable import can_write_file
+from flight.output.durable import DISK_STATUS_NAMES, can_write_file, status_errno
 from flight.output.progress import Progress
 from twin.faults import FaultSpec, parse_fault
 from twin.sim import SimDivergence
@@ -179,8 +178,8 @@ def run_one(fault: FaultSpec | None, seed: int, steps: int, iterations: int, dep
     if status != "crashed":
         link.land()
     link.close()
-    if status == "disk_full":  # not an outcome of the fault: stop the campaign (resumable)
-        raise OSError(errno.ENOSPC, f"{out.name}: {result.reason}")  # its logs' own words
+    if status in DISK_STATUS_NAMES:  # not an outcome of the fault: stop the campaign
+        raise OSError(status_errno(status), f"{out.name}: {result.reason}")  # its logs' words
     with (out / OBSERVATIONS_FILE).open() as fh:
         logged = sum(1 for _ in fh) - 1
     return RunOutcome(str(fault) if fault else "none", seed, status, rejected,

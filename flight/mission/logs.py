@@ -17,14 +17,16 @@ reads them back):
 
 Both are appended a step at a time, fsynced (flight.output.durable): a crash loses nothing
 measured. A full disk (ENOSPC, EFBIG under a file-size limit, EDQUOT) is a failsafe,
-`DiskFull`: the mission holds and stops, the caller lands, and every row written before
-stays whole. Floats are written with repr, so they read back bit for bit. Every
+`DiskFull` (status `disk_full`; a disk turned read-only, EROFS, `disk_read_only`; a failing
+one, EIO, `disk_error`): the mission holds and stops, the caller lands, and every row
+written before stays whole. Floats are written with repr, so they read back bit for bit. Every
 column is in docs/formats.md.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import math
@@ -32,7 +34,13 @@ from pathlib import Path
 
 from flight.links.failsafe import FailsafeError
 from flight.links.protocol import RangeSamples
-from flight.output.durable import DISK_REFUSED_ERRNOS, AppendLog, os_error_text, write_atomic
+from flight.output.durable import (
+    DISK_REFUSED_ERRNOS,
+    AppendLog,
+    disk_status,
+    os_error_text,
+    write_atomic,
+)
 from planner.actions import Pose
 
 OBSERVATION_COLUMNS = ("step", "t", "x", "y", "z", "range_m", "valid")
@@ -51,10 +59,15 @@ class LogMismatch(ValueError):
 
 class DiskFull(FailsafeError):
     """A log could not be written: the disk (or the file-size limit, or the quota) is full,
-    or it turned read-only or failing (DISK_REFUSED_ERRNOS: the same failsafe, its errno in
-    the message). The refused rows were cut back; what was written before is whole."""
+    or it turned read-only or failing (DISK_REFUSED_ERRNOS: the same failsafe, its status
+    named by the errno: durable.disk_status). The refused rows were cut back; what was
+    written before is whole."""
 
     status = "disk_full"
+
+    def __init__(self, message: str, err: int = errno.ENOSPC) -> None:
+        super().__init__(message)
+        self.status = disk_status(err)
 
 
 def _append(log: AppendLog, text: str) -> None:
@@ -64,7 +77,7 @@ def _append(log: AppendLog, text: str) -> None:
     except OSError as exc:
         if exc.errno not in DISK_REFUSED_ERRNOS:  # full, read-only, failing
             raise
-        raise DiskFull(f"writing {log.path.name}: {os_error_text(exc)}") from None
+        raise DiskFull(f"writing {log.path.name}: {os_error_text(exc)}", exc.errno) from None
 
 
 def _csv_line(rows: list[list]) -> str:

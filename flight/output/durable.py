@@ -31,6 +31,22 @@ DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 DISK_REFUSED_ERRNOS = (*DISK_FULL_ERRNOS, errno.EROFS, errno.EIO)
 
 
+# The failsafe status a flight stopped by a refused write gets, by what refused it: the
+# disk's own words (a read-only or failing disk is not full: nothing to delete will help).
+DISK_STATUSES = {errno.EROFS: "disk_read_only", errno.EIO: "disk_error"}
+DISK_STATUS_NAMES = ("disk_full", *DISK_STATUSES.values())
+
+
+def disk_status(err: int) -> str:
+    """`disk_full` (ENOSPC, EFBIG, EDQUOT), `disk_read_only` (EROFS) or `disk_error` (EIO)."""
+    return DISK_STATUSES.get(err, "disk_full")
+
+
+def status_errno(status: str) -> int:
+    """The errno a DISK_STATUS_NAMES status stands for (ENOSPC for `disk_full`)."""
+    return next((e for e, s in DISK_STATUSES.items() if s == status), errno.ENOSPC)
+
+
 def disk_refused(exc: BaseException) -> bool:
     """Whether `exc` is a write the disk refused (DISK_REFUSED_ERRNOS)."""
     return isinstance(exc, OSError) and exc.errno in DISK_REFUSED_ERRNOS
