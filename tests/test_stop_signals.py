@@ -214,3 +214,30 @@ def test_a_signal_while_the_viewer_server_starts_leaves_no_server(monkeypatch):
         for pid in started:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(pid, signal.SIGKILL)
+
+
+def test_a_signal_while_playwrights_driver_starts_leaves_no_driver(tmp_path, monkeypatch):
+    """A SIGTERM while `view --screenshot` started Playwright's driver (a Node.js process)
+    raised inside sync_playwright's start, whose stop was then never registered: the driver
+    was left running. The signal here comes from the driver itself, the moment Node.js
+    starts (a --require'd script, before the driver answers), so it lands inside the start."""
+    pytest.importorskip("playwright")
+    from playwright.sync_api import sync_playwright
+
+    from flight.interrupt import Terminated, stop_signals_interrupt
+    from flight.output.web_viewer import playwright_started
+
+    preload = tmp_path / "signal_parent.js"
+    preload.write_text("process.kill(process.ppid, 'SIGTERM');\n")
+    monkeypatch.setenv("NODE_OPTIONS", f"--require {preload}")  # the driver's environment
+    before = descendants(os.getpid())
+    with stop_signals_interrupt(), pytest.raises(Terminated):
+        with playwright_started(sync_playwright):
+            pytest.fail("Playwright started while a SIGTERM was due")
+    left = descendants(os.getpid()) - before
+    try:
+        assert not left, left  # stopped before the signal was raised, not later
+    finally:  # (a driver the old code left: not left for the rest of the suite)
+        for pid in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)

@@ -224,7 +224,7 @@ def photograph(url: str, out: Path, viewport: tuple[int, int] = VIEWPORT,
                 if pids is not None:
                     pids.append(proc.pid)
             port = _devtools_port(Path(profile), proc, deadline)
-            with sync_playwright() as pw:
+            with playwright_started(sync_playwright) as pw:
                 browser = pw.chromium.connect_over_cdp(f"http://127.0.0.1:{port}")
                 try:
                     page = browser.contexts[0].new_page()
@@ -238,6 +238,18 @@ def photograph(url: str, out: Path, viewport: tuple[int, int] = VIEWPORT,
         finally:
             if proc is not None:
                 _stop(proc)
+
+
+@contextlib.contextmanager
+def playwright_started(sync_playwright) -> Iterator:
+    """`with sync_playwright() as pw`, its driver (a Node.js process) started with the stop
+    signals deferred: one that lands while the driver starts comes once its stop is
+    registered, so the driver is stopped with the rest (a Ctrl-C or SIGTERM inside the
+    plain `with`'s start left it running)."""
+    with contextlib.ExitStack() as stack:
+        with deferred():
+            pw = stack.enter_context(sync_playwright())
+        yield pw
 
 
 def _wait_until_drawn(page, out: Path, deadline: float) -> np.ndarray:
