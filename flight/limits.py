@@ -26,6 +26,10 @@ MAX_SAMPLES = 1_000  # readings (or reward points) per action
 MAX_RANGE_RATE_HZ = 500.0
 MAX_DEPTH = 10  # MCTS look-ahead: a rollout's fantasy belief grows by depth x samples
 MAX_ITERATIONS = 100_000  # MCTS iterations a decision: one tree node each
+# The exhaustive planner builds every node of the full tree a decision, n + n^2 + ... +
+# n^depth for n discrete actions: held to what MCTS may build (depth 10 of the five asked
+# for 12 million fantasy steps a decision: it never finished a step).
+MAX_EXHAUSTIVE_NODES = MAX_ITERATIONS
 MAX_GRID = 500  # evaluation grid points a side: the final posterior is grid^2 x readings
 # The twin's reference for one action is sampled at the control rate (500 Hz): an action of
 # action_length m at speed m/s lasts action_length / speed s (more in sharp bends).
@@ -69,7 +73,9 @@ LIMITS = (
     ("steps", MAX_STEPS), ("readings or reward points an action", MAX_SAMPLES),
     ("range_rate_hz (the twin's readings a second)", MAX_RANGE_RATE_HZ),
     ("depth", MAX_DEPTH),
-    ("iterations", MAX_ITERATIONS), ("grid points a side", MAX_GRID),
+    ("iterations", MAX_ITERATIONS),
+    ("the exhaustive planner's tree nodes (n + ... + n^depth, n discrete actions)",
+     MAX_EXHAUSTIVE_NODES), ("grid points a side", MAX_GRID),
     ("seconds an action (action_length / speed)", MAX_ACTION_S),
     ("terrain nodes (area / resolution^2, height maps, meshes)", MAX_TERRAIN_NODES),
     ("trials or seeds", MAX_TRIALS), ("runs a sweep (cells x planners x trials)", MAX_RUNS),

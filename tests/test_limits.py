@@ -47,6 +47,13 @@ REFUSED = [
     (["fly", "--rerun", "off", "--steps", str(MAX_READINGS // 20 + 1)], {},
      "readings is more than"),  # the twin's 20 readings an action
     (["fly", "--rerun", "off", "--range-rate-hz", "1000"], {}, "more than the limit of 500"),
+    # The exhaustive planner's full tree: depth 8 of the five is 488,280 nodes, depth 5 of
+    # max_turn_deg 150's eleven 177,155 (depth 10 ran a first step for ever).
+    (FLY + ["--planner", "exhaustive", "--depth", "8"], {}, "488,280 tree nodes"),
+    (FLY + ["--planner", "exhaustive", "--depth", "5", "--max-turn-deg", "150"], {},
+     "depth at most 4"),
+    (["experiment", "--planners", "random,exhaustive", "--depth", "8"], {},
+     "488,280 tree nodes"),
 ]
 
 
@@ -104,6 +111,14 @@ def test_the_twin_readings_follow_the_rate_and_the_action_s_duration():
         MissionConfig(speed=1e308)
     with pytest.raises(ConfigError, match="range_rate_hz"):
         MissionConfig(range_rate_hz=0.0)
+
+
+def test_the_exhaustive_planners_deepest_trees_within_the_limit_are_taken():
+    # The limit's own edge: depth 7 of the five (97,655 nodes), 4 of the eleven (16,104).
+    MissionConfig(planner="exhaustive", depth=7)
+    MissionConfig(planner="exhaustive", depth=4, max_turn_deg=150.0)
+    MissionConfig(planner="exhaustive", depth=7, max_turn_deg=150.0, discrete_turn_deg=60.0)
+    MissionConfig(planner="bopomdp", depth=MAX_DEPTH)  # MCTS builds only what it visits
 
 
 def test_the_limits_are_in_the_help(capsys):

@@ -97,6 +97,8 @@ class ExperimentConfig:
             object.__setattr__(self, "mission", MissionConfig(**EXPERIMENT_DEFAULTS))
         validate(self)
         self.mission.check_readings(self.link)
+        if "exhaustive" in self.planners:
+            self.mission.check_exhaustive()
 
     @property
     def n_workers(self) -> int:

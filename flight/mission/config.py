@@ -30,6 +30,7 @@ from flight.config import (
 from flight.limits import (
     MAX_ACTION_S,
     MAX_DEPTH,
+    MAX_EXHAUSTIVE_NODES,
     MAX_GRID,
     MAX_ITERATIONS,
     MAX_KAPPA,
@@ -45,7 +46,7 @@ from flight.limits import (
     MIN_LENGTHSCALE_M,
     MIN_TURN_DEG,
 )
-from planner.actions import MAX_TURN_DEG
+from planner.actions import MAX_TURN_DEG, turns_up_to
 from planner.bo_mcts import ActionBO
 from planner.hyper import MEAN_MODELS
 from planner.kernels import KERNELS
@@ -222,6 +223,8 @@ class MissionConfig:
         if self.discrete_turn_deg is not None and self.discrete_turn_deg > self.max_turn_deg:
             raise ConfigError(f"discrete_turn_deg {self.discrete_turn_deg:g} must be at most "
                               f"max_turn_deg {self.max_turn_deg:g}")
+        if self.planner == "exhaustive":
+            self.check_exhaustive()
         if self.hyper == "learned":
             for key, median in (("variance_bounds", self.kernel_variance),
                                 ("lengthscale_bounds", self.lengthscale),
@@ -252,6 +255,19 @@ class MissionConfig:
             raise ConfigError(f"range_rate_hz {self.range_rate_hz:g} gives less than one "
                               f"reading an action of {self.action_duration_s:g} s "
                               f"(action_length / speed): {fix}")
+
+    def check_exhaustive(self) -> None:
+        """ConfigError when the exhaustive planner's full tree (n + n^2 + ... + n^depth
+        nodes for the n discrete actions) is past MAX_EXHAUSTIVE_NODES (flight.limits)."""
+        n = len(turns_up_to(self.discrete_turn_deg or self.max_turn_deg))
+        nodes = sum(n**d for d in range(1, self.depth + 1))
+        if nodes > MAX_EXHAUSTIVE_NODES:
+            deepest = max(d for d in range(1, MAX_DEPTH + 1)
+                          if sum(n**i for i in range(1, d + 1)) <= MAX_EXHAUSTIVE_NODES)
+            raise ConfigError(f"the exhaustive planner at depth {self.depth} builds "
+                              f"{nodes:,} tree nodes a decision ({n} actions), more than the "
+                              f"limit of {MAX_EXHAUSTIVE_NODES:,} (flight.limits): depth at "
+                              f"most {deepest}, or use bopomdp")
 
     @property
     def action_duration_s(self) -> float:
