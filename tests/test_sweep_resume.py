@@ -317,3 +317,25 @@ def test_a_resume_over_a_changed_height_map_is_refused(tmp_path, capsys):
     (out / "config.json").write_text(json.dumps(doc))
     assert main(["experiment", "--resume", str(out), "--quiet"]) == 0
     assert len(log.read_text().splitlines()) == 2
+
+
+def test_a_sweep_given_an_axis_key_by_flag_resumes(tmp_path, capsys):
+    # config.json records the optional axes it did not sweep as null and the flags' keys
+    # in its mission: reading it back took the null axes for axes, refused the mission's
+    # hyper ("[mission] may not set 'hyper'") and the sweep could never be resumed.
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SWEEP.replace('"two_pits", "hills"', '"hills"').replace(
+        "kappas = [1.0, 5.0]", "kappas = [1.0]"))
+    flags = ["--hyper", "learned", "--terrain-scale", "0.5", "--terrain-size", "8x8",
+             "--quiet"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    for out in (whole, cut):
+        assert main(["experiment", "--sweep", str(sweep), *flags, "--out", str(out)]) == 0
+    log = cut / RESULTS_FILE
+    log.write_text(log.read_text().splitlines(keepends=True)[0])  # as a kill leaves it
+    assert main(["experiment", "--resume", str(cut), "--quiet"]) == 0, capsys.readouterr().err
+    assert len(_records(cut)) == 4  # two planners x two trials
+    for name in ("sweep.csv", "sweep.md"):
+        assert (cut / name).read_bytes() == (whole / name).read_bytes(), name
+    cell = "hills_kappa1_depth2_std"
+    _same_files(cut / cell, whole / cell)

@@ -200,8 +200,9 @@ class SweepSpec:
         if not isinstance(mission, dict):
             raise ConfigError(f"{source}: [mission] must be a table of MissionConfig keys")
         known = {f.name for f in fields(MissionConfig)}
+        # (an axis recorded as null in config.json is no axis: its key may be in [mission])
         grid_keys = GRID_MISSION_KEYS + tuple(k for axis, k in OPTIONAL_AXES.items()
-                                              if axis in data)
+                                              if data.get(axis) is not None)
         for key in mission:
             if key in grid_keys:
                 raise ConfigError(f"{source}: [mission] may not set {key!r} (a sweep key "
