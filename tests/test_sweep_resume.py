@@ -262,6 +262,11 @@ def test_sweep_writes_a_folder_per_cell_and_the_combined_table(tmp_path, capsys)
     (SWEEP + "kappa = 2\n", [], "[mission] may not set 'kappa'"),
     (SWEEP.replace("trials = 2", "trials = 0"), [], "trials must be a positive integer"),
     (SWEEP, ["--kappa", "3"], "--kappa conflicts with a sweep"),
+    # (these two said "[mission] may not set 'hyper'", a table the user never wrote)
+    (SWEEP.replace("[mission]", 'hypers = ["fixed"]\n[mission]'), ["--hyper", "learned"],
+     "--hyper conflicts with a sweep (the sweep's 'hypers' sets it)"),
+    (SWEEP.replace("[mission]", "amplitudes = [1.0]\n[mission]"), ["--terrain-scale", "2"],
+     "--terrain-scale conflicts with a sweep (the sweep's 'amplitudes' sets it)"),
     ("terrains = [", [], "malformed TOML"),
 ])
 def test_bad_sweep_file_is_one_line_and_status_2(tmp_path, capsys, text, flags, message):
@@ -339,3 +344,14 @@ def test_a_sweep_given_an_axis_key_by_flag_resumes(tmp_path, capsys):
         assert (cut / name).read_bytes() == (whole / name).read_bytes(), name
     cell = "hills_kappa1_depth2_std"
     _same_files(cut / cell, whole / cell)
+
+
+def test_a_config_key_the_sweep_sets_is_named_as_given(tmp_path, capsys):
+    sweep, config = tmp_path / "sweep.toml", tmp_path / "mission.toml"
+    sweep.write_text(SWEEP)
+    config.write_text("kappa = 2.0\n")
+    assert main(["experiment", "--sweep", str(sweep), "--config", str(config), "--out",
+                 str(tmp_path / "o")]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == [f"bopomdp: error: {config}: 'kappa' conflicts with a sweep (the sweep "
+                     f"sets it; give it in the sweep file)"]

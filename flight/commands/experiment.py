@@ -21,6 +21,8 @@ from flight.experiments.config import (
     DEFAULT_PLANNERS,
     DEFAULT_TRIALS,
     EXPERIMENT_DEFAULTS,
+    GRID_MISSION_KEYS,
+    OPTIONAL_AXES,
     ExperimentConfig,
     SweepSpec,
 )
@@ -104,12 +106,24 @@ def sweep_from_args(args: argparse.Namespace, base: SweepSpec | None = None) -> 
         if _given(args, key):
             doc[key] = getattr(args, key)
     mission = dict(doc.get("mission", {}))
+    # The keys the sweep's own axes set, by axis: a flag or --config key setting one is
+    # named as given (it reached the [mission] check below as "[mission] may not set").
+    swept = {key: axis for axis, key in OPTIONAL_AXES.items() if doc.get(axis) is not None}
     if args.config is not None:
-        mission.update(load_toml(args.config))
+        given = load_toml(args.config)
+        for key in given:
+            if key in swept or key in GRID_MISSION_KEYS:
+                raise ConfigError(f"{args.config}: {key!r} conflicts with a sweep (the sweep "
+                                  f"sets it{f' by its {swept[key]!r}' if key in swept else ''}"
+                                  f"; give it in the sweep file)")
+        mission.update(given)
     if _given(args, "iterations"):
         mission["iterations"] = args.iterations
     for key in ("terrain_size", *LEARNING_FLAGS):
         if _given(args, key):
+            if key in swept:
+                raise ConfigError(f"--{key.replace('_', '-')} conflicts with a sweep (the "
+                                  f"sweep's {swept[key]!r} sets it)")
             mission[key] = getattr(args, key)
     if mission:
         doc["mission"] = mission
