@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -159,6 +160,17 @@ def test_a_malformed_mesh_is_refused_in_our_words(tmp_path, capsys, name, text, 
         path.write_text(text)
     err = _refused(capsys, [*FLY, "--terrain", str(path), "--out", str(tmp_path / "o")])
     assert says in err and str(path) in err
+
+
+@pytest.mark.parametrize("make", [lambda p: p.symlink_to("/dev/zero"), os.mkfifo],
+                         ids=["device", "fifo"])
+def test_a_terrain_file_that_is_no_regular_file_is_named_so(tmp_path, capsys, make):
+    # It said "does not exist" of a file that does (and it is never read: it may not end).
+    path = tmp_path / "map.npy"
+    make(path)
+    err = _refused(capsys, [*FLY, "--terrain", str(path), "--terrain-size", "10x10",
+                            "--out", str(tmp_path / "o")])
+    assert f"terrain file {path} is not a regular file" in err
 
 
 def test_a_terrain_size_for_a_mesh_is_refused_not_ignored(tmp_path, capsys):

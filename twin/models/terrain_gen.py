@@ -432,8 +432,9 @@ def make_terrain(spec: str, rng: np.random.Generator,
     if suffix in (".npy", ".png") or suffix in MESH_SUFFIXES:
         if path.is_dir():
             raise TerrainError(f"terrain file {spec} is a folder, not a file")
-        if not path.is_file():
-            raise TerrainError(f"terrain file {spec} does not exist")
+        if not path.is_file():  # (a device or FIFO: not read, it may never end)
+            raise TerrainError(f"terrain file {spec} " + ("is not a regular file" if
+                               path.exists() else "does not exist"))
         if suffix in MESH_SUFFIXES:
             if size is not None:  # it was recorded in run.json and silently not used
                 raise TerrainError(f"mesh {spec} has its own footprint: a terrain size "
