@@ -388,3 +388,23 @@ def test_a_screenshot_streamed_to_stdout_is_not_followed_by_the_wrote_line(
     assert main(["view", str(kinematic_run), "--screenshot", str(shot)]) == 0
     out, err = capfdbinary.readouterr()
     assert out == f"wrote {shot}\n".encode() and shot.read_bytes() == picture
+
+
+def test_an_empty_recording_is_one_line_not_a_blank_viewer(tmp_path, capsys):
+    # A recording rerun can read that holds nothing but its own properties: --check listed
+    # "/__properties", --screenshot photographed an empty viewer, both with exit 0.
+    import rerun as rr
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    stream = rr.RecordingStream("someone_else")
+    stream.save(str(empty / "flight.rrd"))
+    stream.flush()
+    stream.disconnect()
+    assert set(read_entities(empty / "flight.rrd")) == {"/__properties"}
+    for argv in (["--check"], ["--screenshot", str(tmp_path / "shot.png")]):
+        assert main(["view", str(empty), *argv]) == 2
+        err = capsys.readouterr().err
+        assert err == (f"bopomdp: error: recording {empty / 'flight.rrd'} holds nothing to "
+                       f"show (no entity logged in it)\n")
+    assert not (tmp_path / "shot.png").exists()

@@ -16,13 +16,21 @@ from flight.output.durable import is_open_file_at
 from flight.output.recorder import viewer_executable
 from flight.output.rrd import read_entities, recordings_of
 
+# What every rerun recording holds, logged by rerun itself (its properties): no data.
+RERUN_OWN_ENTITIES = ("/__properties",)
+
 
 def _entities(path: Path) -> dict[str, dict]:
-    """read_entities(path); ConfigError naming the file if rerun cannot read it."""
+    """read_entities(path); ConfigError naming the file if rerun cannot read it, or if it
+    holds nothing but rerun's own properties (an empty recording: a blank viewer, or a
+    screenshot of one, exit 0)."""
     try:
-        return read_entities(path)
+        entities = read_entities(path)
     except Exception as exc:  # rerun's reader raises its own kinds on a damaged file
         raise ConfigError(f"cannot read recording {path}: {exc}") from None
+    if not set(entities) - set(RERUN_OWN_ENTITIES):
+        raise ConfigError(f"recording {path} holds nothing to show (no entity logged in it)")
+    return entities
 
 
 def run(args: argparse.Namespace) -> int:
