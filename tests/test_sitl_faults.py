@@ -311,3 +311,85 @@ def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys)
     assert abs(hold_p[2] - before[-1, 3]) <= HOLD_TOL_M  # no climb, no descent: same height
     # Then no setpoint at all (a landing vehicle gets none); 50 ms for frames in flight.
     assert not np.any(sp[:, 0] > t_land + 0.05)
+
+
+@contextlib.contextmanager
+def _router_with_strangers(vehicle_link: str):
+    """A MAVLink router (as mavlink-router on a real drone) between the client and the
+    vehicle, over real UDP, that also forwards the link's other talkers to the client: the
+    vehicle's own camera (system 1, component 100, MAV_AUTOPILOT_INVALID) and another
+    vehicle (system 2: an autopilot, disarmed, custom mode 0), each heartbeating at 5 Hz,
+    the camera from the start, the other vehicle once the client has heard the vehicle's
+    own heartbeat (which of two vehicles heard first to fly is not the client's to guess).
+    Yields (the client's link spec, a list that counts the strangers' heartbeats sent)."""
+    import select
+    import socket
+    import threading
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    vehicle = ("127.0.0.1", int(vehicle_link.rsplit(":", 1)[1]))
+    port = free_udp_port()
+    front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    front.bind(("127.0.0.1", port))
+    back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    back.bind(("127.0.0.1", 0))
+    client, sent, done = [], [], threading.Event()
+
+    class ToClient:
+        def write(self, data: bytes) -> None:
+            if client:
+                front.sendto(data, client[0])
+                sent.append(1)
+
+    camera = mavlink.MAVLink(ToClient(), srcSystem=1, srcComponent=100)
+    other = mavlink.MAVLink(ToClient(), srcSystem=2, srcComponent=1)
+    reader = mavlink.MAVLink(None)  # the vehicle's frames, as the client reads them
+    reader.robust_parsing = True
+    heard = []
+
+    def route() -> None:
+        next_beat = time.monotonic()
+        while not done.is_set():
+            for sock in select.select([front, back], [], [], 0.05)[0]:
+                data, addr = sock.recvfrom(65536)
+                if sock is front:
+                    client[:] = [addr]
+                    back.sendto(data, vehicle)
+                elif client:
+                    front.sendto(data, client[0])
+                    heard.extend(m for m in reader.parse_buffer(data) or []
+                                 if m.get_type() == "HEARTBEAT")
+            if time.monotonic() >= next_beat:
+                camera.heartbeat_send(mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID,
+                                      0, 0, mavlink.MAV_STATE_ACTIVE)
+                if heard:
+                    other.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR,
+                                         mavlink.MAV_AUTOPILOT_PX4, 0, 0,
+                                         mavlink.MAV_STATE_STANDBY)
+                next_beat += 0.2
+
+    thread = threading.Thread(target=route, daemon=True)
+    thread.start()
+    try:
+        yield f"mavlink://127.0.0.1:{port}", sent
+    finally:
+        done.set()
+        thread.join()
+        front.close()
+        back.close()
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_other_talkers_on_the_link_are_not_taken_for_the_vehicle(tmp_path, autopilot):
+    # The vehicle's camera's heartbeat (MAV_AUTOPILOT_INVALID, mode 0, disarmed) was taken
+    # for the vehicle's: "the vehicle left OFFBOARD for UNKNOWN", failsafe mode_changed, and
+    # the vehicle left in the air without setpoints; its commands went to the camera.
+    with _sitl(tmp_path, "--autopilot", autopilot) as (link, stats_path), \
+            _router_with_strangers(link) as (routed, strangers):
+        rc, summary = _fly(tmp_path, routed, 3)
+    assert rc == 0, summary.get("stop_reason")
+    assert len(strangers) > 10  # heard all along the mission (5 Hz each, several seconds)
+    assert summary["status"] == "completed" and summary["steps_flown"] == 3
+    s = json.loads(stats_path.read_text())
+    assert s["setpoints"] > 0 and s["commands"] > 0  # the vehicle itself was flown

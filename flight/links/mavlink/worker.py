@@ -95,6 +95,7 @@ class SetpointWorker:
         self.stream: Stream | None = None
         self.t0_vehicle = 0.0  # the current stream's start, vehicle s
         self.target = (1, 1)  # the vehicle's (system, component), from its heartbeat
+        self.locked = False  # the target is the first autopilot's that heartbeated
         self.last_good: Setpoint | None = None  # the last setpoint sent
         # Link loss = no HEARTBEAT *or* no (finite) LOCAL_POSITION_NED for link_loss_s: a
         # vehicle whose heartbeat stopped is not trusted, one without a pose cannot be flown.
@@ -148,11 +149,20 @@ class SetpointWorker:
             mtype = msg.get_type()
             if mtype not in FORWARDED:
                 continue
+            source = (msg.get_srcSystem(), msg.get_srcComponent())
             if mtype == "HEARTBEAT":
-                if msg.type == mavlink.MAV_TYPE_GCS:
+                # The vehicle is the first autopilot heard; a ground station's, a camera's,
+                # a gimbal's or a companion computer's heartbeat (MAV_AUTOPILOT_INVALID),
+                # or another vehicle's, is not its: taken for it, its mode 0 and disarmed
+                # flags were a pilot's takeover, its silence the link's.
+                if (msg.type == mavlink.MAV_TYPE_GCS
+                        or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID
+                        or (self.locked and source != self.target)):
                     continue
-                self.target = (msg.get_srcSystem(), msg.get_srcComponent())
+                self.target, self.locked = source, True
                 self.heartbeat.feed(now)
+            elif self.locked and source[0] != self.target[0]:
+                continue  # another vehicle's telemetry (its own system id)
             elif mtype in ("LOCAL_POSITION_NED", "ATTITUDE", "ODOMETRY"):
                 if mtype != "ATTITUDE" and all(math.isfinite(v) for v in (msg.x, msg.y, msg.z)):
                     self.pose.feed(now)
