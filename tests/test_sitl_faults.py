@@ -393,3 +393,58 @@ def test_other_talkers_on_the_link_are_not_taken_for_the_vehicle(tmp_path, autop
     assert summary["status"] == "completed" and summary["steps_flown"] == 3
     s = json.loads(stats_path.read_text())
     assert s["setpoints"] > 0 and s["commands"] > 0  # the vehicle itself was flown
+
+
+REFUSING_VEHICLE = """
+import sys, time
+from pymavlink import mavutil
+port, refused, result = (int(v) for v in sys.argv[1:4])
+m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
+print("listening", flush=True)
+t0 = next_beat = time.monotonic()
+while True:
+    now = time.monotonic()
+    msg = m.recv_match(blocking=True, timeout=0.02)
+    if msg is not None and msg.get_type() == "COMMAND_LONG":
+        if msg.command == refused:  # PX4 says why first
+            m.mav.statustext_send(mavutil.mavlink.MAV_SEVERITY_CRITICAL,
+                                  b"Arming denied: Resolve system health failures")
+        m.mav.command_ack_send(msg.command, result if msg.command == refused else 0)
+    if now >= next_beat:
+        t = int((now - t0) * 1000)
+        try:  # a PX4 quadrotor, disarmed, on the ground
+            m.mav.heartbeat_send(2, 12, 1, 0, 3)
+            m.mav.local_position_ned_send(t, 0, 0, 0, 0, 0, 0)
+            m.mav.attitude_send(t, 0, 0, 0, 0, 0, 0)
+            m.mav.distance_sensor_send(t, 5, 4000, 3, 0, 0, 25, 255)
+        except OSError:  # no client yet
+            pass
+        next_beat = now + 0.05
+"""
+
+
+@pytest.mark.parametrize(("command", "result", "names"), [
+    (400, 1, "command 400 MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_TEMPORARILY_REJECTED"),
+    (176, 2, "command 176 MAV_CMD_DO_SET_MODE: MAV_RESULT_DENIED"),
+])
+def test_a_vehicle_that_refuses_to_arm_is_named_with_its_reason(tmp_path, capsys, command,
+                                                               result, names):
+    # It said "vehicle refused command 400 (MAV_RESULT 1)": numbers a user must look up,
+    # and not the vehicle's own reason. A stand-in for a real drone whose pre-arm checks
+    # fail (the sitl's never do on the ground), over real UDP.
+    port = free_udp_port()
+    vehicle = subprocess.Popen([sys.executable, "-c", REFUSING_VEHICLE, str(port),
+                                str(command), str(result)], stdout=subprocess.PIPE,
+                               text=True, env={**os.environ, "MAVLINK20": "1"})
+    try:
+        assert vehicle.stdout.readline() == "listening\n"
+        rc, _ = _fly(tmp_path, f"udpout:127.0.0.1:{port}", 2)
+    finally:
+        vehicle.kill()
+        vehicle.wait()
+        vehicle.stdout.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert err[0] == (f"bopomdp: error: the vehicle refused {names}; it says 'Arming denied: "
+                      f"Resolve system health failures'")
+    assert not (tmp_path / "run").exists()  # nothing flown, nothing kept

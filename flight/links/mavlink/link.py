@@ -110,6 +110,19 @@ class MavlinkConfig:
             raise ValueError(f"mavlink origin must be finite, got {self.origin}")
 
 
+def enum_name(enum: str, value: int) -> str:
+    """pymavlink's name of `value` in MAVLink enum `enum` ('MAV_RESULT_DENIED'), or the
+    number for a value the dialect does not know."""
+    entry = mavlink.enums.get(enum, {}).get(int(value))
+    return entry.name if entry is not None else f"{enum} {value}"
+
+
+def command_name(command: int) -> str:
+    """'176 MAV_CMD_DO_SET_MODE': a command's number, which ground stations show, and its
+    name."""
+    return f"{command} {enum_name('MAV_CMD', command)}"
+
+
 class MavlinkLink:
     """A MAVLink vehicle as a `DroneLink`. See the module docstring.
 
@@ -263,6 +276,7 @@ class MavlinkLink:
         acks = self.telemetry.acks
         for attempt in range(COMMAND_ATTEMPTS):
             acks.clear()
+            self.telemetry.said = None  # what it says from now on is about this command
             self._inbox.put(("send", "command_long", dict(command=command, confirmation=attempt,
                                                           param1=p[0], param2=p[1], param3=p[2],
                                                           param4=p[3], param5=p[4], param6=p[5],
@@ -276,9 +290,12 @@ class MavlinkLink:
             if ack["result"] == mavlink.MAV_RESULT_ACCEPTED or (
                     accept_in_progress and ack["result"] == mavlink.MAV_RESULT_IN_PROGRESS):
                 return
-            raise LinkError(f"vehicle refused command {command} (MAV_RESULT {ack['result']})")
-        raise LinkError(f"no COMMAND_ACK for command {command} from {self.spec} within "
-                        f"{c.link_timeout:g} s{self._unheard}")
+            said = self.telemetry.said
+            raise LinkError(f"the vehicle refused command {command_name(command)}: "
+                            f"{enum_name('MAV_RESULT', ack['result'])}"
+                            f"{f'; it says {said!r}' if said else ''}")
+        raise LinkError(f"no COMMAND_ACK for command {command_name(command)} from "
+                        f"{self.spec} within {c.link_timeout:g} s{self._unheard}")
 
     def send_stream(self, stream: Stream, start_at: float | None = None) -> float:
         """Make `stream` the worker's setpoint stream, started at vehicle time `start_at`

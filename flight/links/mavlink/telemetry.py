@@ -47,7 +47,8 @@ class VehicleTelemetry:
     their rejection counts), last_rx (wall time of the last heartbeat or accepted pose),
     positions [(vehicle s, ENU m (3,))], attitudes [(vehicle s, quaternion FLU -> ENU)],
     ranges [(vehicle s, current cm, min cm, max cm, signal quality)], acks [COMMAND_ACK
-    fields], and clock (vehicle.clock.VehicleClock) fed by the pose stamps.
+    fields], said (the text of its last STATUSTEXT of warning severity or worse, or None),
+    and clock (vehicle.clock.VehicleClock) fed by the pose stamps.
     """
 
     def __init__(self, failsafe: FailsafeConfig, clock, wall: float,
@@ -65,6 +66,7 @@ class VehicleTelemetry:
         self.attitudes: list[tuple[float, np.ndarray]] = []
         self.ranges: list[tuple[float, int, int, int, int]] = []
         self.acks: list[dict] = []
+        self.said: str | None = None  # the vehicle's last STATUSTEXT warning (or worse)
 
     def take(self, mtype: str, m: dict, wall: float) -> None:
         """One forwarded message."""
@@ -93,6 +95,8 @@ class VehicleTelemetry:
                                     int(m.get("signal_quality", 0))))
         elif mtype == "COMMAND_ACK":
             self.acks.append(m)
+        elif mtype == "STATUSTEXT" and m["severity"] <= mavlink.MAV_SEVERITY_WARNING:
+            self.said = str(m["text"]).strip()  # PX4's "Arming denied: ..." says why
         elif mtype == "ODOMETRY":
             self._odometry(m, wall)
         for buf in (self.positions, self.attitudes, self.ranges):
