@@ -12,16 +12,21 @@ a Ctrl-C at any moment with one line and status 130 (flight.interrupt).
 from __future__ import annotations
 
 import argparse
+import atexit
+import gc
 import os
 import re
 import sys
 from collections.abc import Sequence
-from importlib import metadata
 from typing import NoReturn
 
 from flight.output.console import open_closed_standard_streams
 
 open_closed_standard_streams()  # before any file is opened: none may take their numbers
+# At exit the interpreter's last garbage collections walk every object left (scipy's,
+# matplotlib's, MuJoCo's: half a second of a flight's exit); the command has closed what it
+# wrote by then (its files, run folders, the recorder joined), so they are skipped.
+atexit.register(gc.freeze)
 
 from flight.exits import EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE  # noqa: E402
 from flight.interrupt import (  # noqa: E402
@@ -38,10 +43,10 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
         BEHAVIOUR_DEFAULTS,
         DEFAULT_PLANNERS,
         DEFAULT_TRIALS,
+        EXECUTORS,
         EXPERIMENT_DEFAULTS,
         EXPERIMENT_LINKS,
     )
-    from flight.experiments.executors import EXECUTORS
     from flight.limits import describe_limits
     from flight.links.protocol import LinkError
     from flight.mission.config import BELIEFS, HYPER_MODES, LEARNING_FLAGS
@@ -59,7 +64,7 @@ with quiet_interrupt():  # a Ctrl-C during these imports: one line, not their tr
     from twin.sitl.link_faults import RANGE_FAULTS
 
 PROG = "bopomdp"
-COMMANDS = ("fly", "experiment", "sitl", "faults", "view")
+COMMANDS = ("fly", "experiment", "compare", "sitl", "faults", "view")
 MUJOCO_COMMANDS = ("fly", "experiment", "sitl", "faults")  # those that may load the twin
 TERRAINS = ", ".join(GENERATORS)
 LIMITS_HELP = (f"Limits (flight.limits; past one, a one-line refusal before anything is "
@@ -88,10 +93,24 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _version() -> str:
+    from importlib import metadata  # lazy: 25 ms of every command's start, for --version
+
     try:
         return metadata.version("bopomdp-twin")
     except metadata.PackageNotFoundError:  # run from a checkout without installing it
         return "unknown (not installed)"
+
+
+class _VersionAction(argparse.Action):
+    """--version, argparse's own but looking the version up only when asked."""
+
+    def __init__(self, option_strings: list[str], dest: str = argparse.SUPPRESS) -> None:
+        super().__init__(option_strings, dest, default=argparse.SUPPRESS, nargs=0,
+                         help="show program's version number and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None) -> NoReturn:
+        print(f"{PROG} {_version()}")
+        parser.exit()
 
 
 def _link_kind(text: str) -> str:
@@ -224,7 +243,9 @@ def _fly_parser(sub) -> None:
                      help="continue the interrupted flight in RUN_DIR (its run.json, "
                           "steps.csv and observations.csv) to its total number of steps, "
                           "writing what an uninterrupted flight would have; mission flags, "
-                          "--config, --link and --fault must equal the recorded ones")
+                          "--config, --link and --fault must equal the recorded ones; a "
+                          "MAVLink vehicle still in the air is taken back there, not armed "
+                          "or taken off again")
 
 
 def _experiment_parser(sub) -> None:
@@ -311,6 +332,10 @@ def _sitl_parser(sub) -> None:
                       help=f"testing: DISTANCE_SENSOR goes {', '.join(RANGE_FAULTS)} (under "
                            f"the minimum height above ground) S sim seconds after arming, "
                            f"or once the vehicle is D m from where it armed (e.g. low@1.5m)")
+    sitl.add_argument("--param", action="append", default=None, metavar="NAME=VALUE",
+                      help="set one of the PX4 parameters it obeys at boot, as a ground "
+                           "station would (repeatable), e.g. COM_OBL_RC_ACT=0: after an "
+                           "offboard loss it hovers in POSCTL instead of landing")
     sitl.add_argument("--pilot-takeover", type=float, default=None, metavar="D",
                       help="testing: a pilot takes over (an RC switch to POSCTL, ArduPilot "
                            "LOITER) once the vehicle is D m from where it armed")
@@ -349,6 +374,26 @@ def _faults_parser(sub) -> None:
     faults.add_argument("--quiet", action="store_true", help="no progress")
 
 
+def _compare_parser(sub) -> None:
+    compare = sub.add_parser(
+        "compare", help="one planner of an experiment run against another, trial by trial",
+        description="Pair one planner's trials in one experiment run (or sweep cell: "
+                    "SWEEP/CELL) with another planner's in the same run or another, trial "
+                    "by trial (trial i starts every planner of a seed from one pose): A minus "
+                    "B on accumulated reward, RMSE, WRMSE and MNLL, with 95 %% intervals, "
+                    "Wilcoxon p-values and the trials higher and lower. Runs whose trials "
+                    "fly other flights (terrain, steps, seed, sensor, ...) are refused; the "
+                    "settings that differ are listed. The folders are only read.")
+    compare.add_argument("run_a", metavar="RUN_A", help="an experiment's run folder")
+    compare.add_argument("planner_a", metavar="PLANNER_A", help="a planner it ran")
+    compare.add_argument("run_b", metavar="RUN_B",
+                         help="the same run folder or another")
+    compare.add_argument("planner_b", metavar="PLANNER_B", help="a planner that ran")
+    compare.add_argument("--json", action="store_true",
+                         help="print the comparison as JSON (summary.json's paired entry, "
+                              "the settings that differ, the median planning times)")
+
+
 def _view_parser(sub) -> None:
     view = sub.add_parser(
         "view", help="open a run's recording in the rerun viewer",
@@ -370,9 +415,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="A quadrotor digital twin that maps terrain "
                      "with BO-POMDP (Morere, Marchant, Ramos, ICRA 2017). `bopomdp COMMAND "
                      "--help` lists a command's flags.")
-    parser.add_argument("--version", action="version", version=f"{PROG} {_version()}")
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for add in (_fly_parser, _experiment_parser, _sitl_parser, _faults_parser, _view_parser):
+    for add in (_fly_parser, _experiment_parser, _compare_parser, _sitl_parser, _faults_parser,
+                _view_parser):
         add(sub)
     return parser
 
@@ -407,6 +453,10 @@ def _dispatch(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         from flight.commands import experiment
 
         return experiment.run(args)
+    if args.command == "compare":
+        from flight.commands import compare
+
+        return compare.run(args)
     if args.command == "sitl":
         from flight.commands import sitl
 

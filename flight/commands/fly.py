@@ -252,10 +252,22 @@ def flight_summary(result: MissionResult, plan: FlightPlan, link: DroneLink,
         "rejected": result.rejected,
         "stop_reason": result.reason,
         "telemetry_rejected": result.telemetry_rejected,  # steps.csv's, over the flight
+        "late_plans": int(getattr(link, "late_plans", 0)),  # this session's (StalePlan)
         "faults": [str(f) for f in plan.faults],
+        "airborne_start": airborne_start(plan, link),
         "wall_time_s": wall_time_s,
         "config": config.to_dict(),
     }
+
+
+def airborne_start(plan: FlightPlan, link: DroneLink) -> dict[str, Any] | None:
+    """How this session took back a vehicle it found in the air (a MAVLink link's
+    `airborne`: no arming, no take-off), with the steps finished before it; None when it
+    took off (or was placed) as a flight does."""
+    airborne = getattr(link, "airborne", None)
+    if airborne is None:
+        return None
+    return {"after_step": plan.resume.step if plan.resume is not None else 0, **airborne}
 
 
 PLANNING_WINDOW = 20  # steps at each end of a flight whose planning times are compared
@@ -387,6 +399,12 @@ def _fly(args, plan: FlightPlan, folder: RunFolder, process: RecorderProcess | N
                   f"{result.replay_mismatch}'s readings (another machine or version?): the "
                   f"belief is the logged one, the flight from there differs from an "
                   f"uninterrupted one", file=sys.stderr)
+        late = int(getattr(link, "late_plans", 0))  # summary.json has it, --quiet or not
+        if late and not args.quiet:
+            print(f"bopomdp: note: {late} of the actions were planned again from where the "
+                  f"vehicle had stopped: their first plans came after it had flown on from "
+                  f"where they were made (fewer --iterations or a smaller --depth plan in "
+                  f"time)", file=sys.stderr)
         # The results first, the recording last: a recording that fails costs only itself.
         refused = _write_results(out, result, plan, link, wall)
     except BaseException:

@@ -15,7 +15,6 @@ instead, the child sees its pipe close and still finishes the file.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import queue
 import shutil
 import sys
@@ -28,13 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from flight.lifeline import sigint_ignored
-from flight.output.rerun_logger import child_main
-from planner.sparse import SparseGP
 
 MODES = ("file", "spawn", "connect", "off")
 STATUS_POLL_S = 0.1  # how often a call looks at what the child reported
 CLOSE_TIMEOUT_S = 60.0
-UNUSED_STOP_S = 10.0
 
 
 def viewer_executable() -> Path | None:
@@ -86,6 +82,11 @@ class RecorderProcess:
     recording ever took."""
 
     def __init__(self) -> None:
+        # Lazy, these two: 80 ms of `bopomdp --help`, which reads MODES from this module.
+        import multiprocessing as mp
+
+        from flight.output.rerun_logger import child_main
+
         ctx = mp.get_context("spawn")
         inbox, self.pipe = ctx.Pipe(duplex=False)
         self.status, status_end = ctx.Pipe(duplex=False)
@@ -110,16 +111,16 @@ class RecorderProcess:
         self._sender: threading.Thread | None = None
 
     def stop(self) -> None:
-        """End the process if no recording took it (it exits on the closed pipe)."""
+        """End the process if no recording took it: killed, not waited for (it holds no
+        file yet; waiting, a refused flag took the second the child spends importing rerun
+        before it sees its pipe closed)."""
         if self.taken:
             return
         self.taken = True
         self.pipe.close()
         self.status.close()
-        self.proc.join(UNUSED_STOP_S)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join()
+        self.proc.kill()
+        self.proc.join()
 
     def open(self, config: VizConfig, altitude: float, recording_id: str | None) -> None:
         """Start the recording in the child (its answer comes with the next calls)."""
@@ -267,6 +268,8 @@ class FlightRecorder:
         held = self._copy
         current = (held is not None and held[0] is gp and held[1] == gp.epoch
                    and gp.n >= held[2])
+        from planner.sparse import SparseGP  # lazy: as multiprocessing above
+
         sparse = isinstance(gp, SparseGP)
         if not current and sparse:
             self._call("belief_reset", "sparse", gp.statistics_copy())

@@ -7,6 +7,10 @@ telemetry it forwards into range samples.
 Taking off: on PX4 the classic offboard take-off (PX4's offboard guide, MAVROS's offb_node):
 a setpoint at the take-off altitude streams first, then OFFBOARD, then arming lifts it off; on
 ArduPilot GUIDED, arming and NAV_TAKEOFF (param7 metres above home), then the same streams.
+A vehicle that is already in the air (a resumed flight's, after a pilot's takeover or the
+mission's death: flight.links.mavlink.airborne) is neither armed nor taken off: a hold
+where it flies streams, then OFFBOARD (GUIDED), then it climbs or descends to the mapping
+altitude and flies to the start pose.
 Each action starts at the speed the previous one's stream still has (setpoints.Spline), as
 the twin flies them. Positions are the mission's world frame; the vehicle reports them about
 its local origin (MavlinkConfig.origin). One progress line per phase: connecting, armed,
@@ -22,6 +26,7 @@ it).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing as mp
 import os
@@ -44,12 +49,19 @@ from flight.links.failsafe import (
     ModeChanged,
     range_ok,
 )
+from flight.links.mavlink.airborne import flying
 from flight.links.mavlink.clock import VehicleClock
 from flight.links.mavlink.connection import parse_link_spec
-from flight.links.mavlink.setpoints import GoTo, Hold, HoldHere, Spline, Stream
+from flight.links.mavlink.setpoints import GoTo, Hold, HoldHere, Spline, Stream, setpoint_at
 from flight.links.mavlink.telemetry import VehicleTelemetry, position_at
 from flight.links.mavlink.worker import run_worker
-from flight.links.protocol import FlightInfo, LinkError, RangeSamples, ground_points
+from flight.links.protocol import (
+    FlightInfo,
+    LinkError,
+    RangeSamples,
+    StalePlan,
+    ground_points,
+)
 from planner.actions import Action, Pose
 from vehicle.frames import LocalFrame
 from vehicle.mavlink import (
@@ -64,6 +76,12 @@ from vehicle.rotations import quat_to_matrix
 
 COMMAND_ATTEMPTS = 3
 OFFBOARD_PRIMING_S = 0.3  # setpoints stream this long before OFFBOARD is asked for
+
+
+# A new action's first setpoint this far (m) from the previous stream's: its plan came too
+# late (StalePlan). The vehicle tracks its setpoints within 0.1-0.2 m at the cruise speed;
+# a smaller jump is flown through, as a plan within the coast always was.
+STALE_JUMP_M = 0.15
 
 
 @dataclass(frozen=True)
@@ -132,7 +150,8 @@ class MavlinkLink:
     (what the vehicle reported, with the rejection counts), events (worker events seen),
     link_state ("ok", "hold": link lost and holding, "landed", or "released": the
     vehicle left the mission's mode, ModeChanged), stats (the worker's
-    setpoint count and largest gap, after close()).
+    setpoint count and largest gap, after close()), airborne (None, or the mode and world
+    position, m, of a vehicle start() found in the air and took back there).
     """
 
     def __init__(self, spec: str, bounds: tuple[float, float, float, float],
@@ -157,6 +176,8 @@ class MavlinkLink:
                          " (a vehicle that requires signed commands ignores unsigned ones: "
                          "--signing-key)")
         self.altitude = 0.0
+        # Where and in which mode start() took back a vehicle already in the air, or None.
+        self.airborne: dict | None = None
         self._t_mission: float | None = None  # vehicle s at the end of start()
         self._mission_mode: int | None = None  # the custom_mode flown in, while it is watched
         self._mode_seen = False  # a heartbeat has reported it (they come at 1 Hz: late)
@@ -167,6 +188,7 @@ class MavlinkLink:
         self._span: tuple[tuple[float, float], tuple[float, float]] | None = None
         self._pose_time: float | None = None  # vehicle s of the last pose() read
         self._spline: tuple[Spline, float] | None = None  # the last action's stream, start
+        self.late_plans = 0  # actions planned again: their first plan came too late (StalePlan)
         ctx = mp.get_context("spawn")
         self._inbox, self._outbox = ctx.Queue(), ctx.Queue()
         c = self.config
@@ -257,7 +279,7 @@ class MavlinkLink:
         elif self._mode_seen and self._mission_mode is not None and self.link_state == "ok":
             self.link_state = "released"
             self._inbox.put(("stop_stream",))  # and the worker's close lands nothing
-            names = px4_mode_name if self.px4 else arducopter_mode_name
+            names = self._mode_name
             raise ModeChanged(f"the vehicle left {names(self._mission_mode)} for "
                               f"{names(mode)} (a pilot took over, or its own failsafe): "
                               f"setpoints stopped, the vehicle left to it, not landed")
@@ -358,7 +380,9 @@ class MavlinkLink:
     # --- DroneLink ---------------------------------------------------------------------------
     def start(self, pose: Pose, altitude: float) -> None:
         """Arm, take off to `altitude` (world z m) in OFFBOARD (PX4) or GUIDED (ArduPilot),
-        fly to the start pose and hover there."""
+        fly to the start pose and hover there. A vehicle already in the air (a resumed
+        flight's: flight.links.mavlink.airborne) is taken back where it flies instead, with
+        no arming and no take-off, and climbs or descends to `altitude` first."""
         c = self.config
         self.altitude = float(altitude)
         target = np.array([pose.x, pose.y, self.altitude])
@@ -368,12 +392,57 @@ class MavlinkLink:
         self._wait(lambda: bool(positions), c.link_timeout,
                    f"no LOCAL_POSITION_NED from {self.spec} within {c.link_timeout:g} s")
         self._mark_span()
+        self._spline = None
+        if self._in_the_air():
+            self._take_back()
+        else:
+            self._take_off()
+        here = self.position()[1]
+        here = np.array([here[0], here[1], self.altitude])
+        self.send_stream(GoTo(here, target, pose.heading, c.speed))
+        self._wait(lambda: float(np.linalg.norm(positions[-1][1] - target)) < c.arrive_tolerance,
+                   c.link_timeout + float(np.linalg.norm(target - here)) / c.speed * 3,
+                   f"{self.spec} did not reach the start pose")
+        self._t_mission = self._vehicle_now()
+        # Watched from here to the landing, once a heartbeat has reported it (the last one
+        # may predate the switch: PX4's heartbeat comes at 1 Hz).
+        self._mission_mode = self._flown_mode()
+        self._mode_seen = False
+        self._wait_vehicle_time(self._t_mission + c.hold_time)
+        self._mark_span()
+        self._say("mapping")
+
+    def _flown_mode(self) -> int:
+        """The custom_mode the mission flies the vehicle in: OFFBOARD or GUIDED."""
+        return (px4_custom_mode("OFFBOARD") if self.px4 else arducopter_custom_mode("GUIDED"))
+
+    def _mode_name(self, custom_mode: int) -> str:
+        return (px4_mode_name if self.px4 else arducopter_mode_name)(custom_mode)
+
+    def _in_the_air(self) -> bool:
+        """Whether the vehicle flies already (flight.links.mavlink.airborne.flying): armed
+        (its heartbeat) and in the air (EXTENDED_SYS_STATE, asked for once if it has not
+        come yet; a disarmed vehicle needs none)."""
+        tel, c = self.telemetry, self.config
+        if tel.armed and tel.landed_state is None:
+            self._inbox.put(("send", "command_long", dict(
+                command=mavlink.MAV_CMD_REQUEST_MESSAGE, confirmation=0,
+                param1=mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, param2=0, param3=0,
+                param4=0, param5=0, param6=0, param7=0)))
+            with contextlib.suppress(LinkError):  # none within the timeout: flying() says
+                self._wait(lambda: tel.landed_state is not None, c.link_timeout, "")
+        return flying(tel.armed, tel.landed_state, self._mode_name(tel.custom_mode), self.px4,
+                      self.spec)
+
+    def _take_off(self) -> None:
+        """Arm and take off to the mapping altitude above where the vehicle stands."""
+        c = self.config
+        positions = self.telemetry.positions
         custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         ground = self.position()[1]
         yaw = self.telemetry.yaw()
         top = np.array([ground[0], ground[1], self.altitude])
         name = "PX4" if self.px4 else "ArduPilot"
-        self._spline = None
         if self.px4:
             # PX4 accepts OFFBOARD only once setpoints stream: stream, switch, then arm. The
             # setpoint is already the take-off altitude (offb_node's way), so the vehicle
@@ -394,21 +463,41 @@ class MavlinkLink:
                           self.altitude - float(self.frame.origin[2]), accept_in_progress=True)
         self._wait(lambda: positions and positions[-1][1][2] > self.altitude - 0.2,
                    c.link_timeout * 3, f"{self.spec} did not reach {self.altitude} m")
-        here = self.position()[1]
-        here = np.array([here[0], here[1], self.altitude])
-        self.send_stream(GoTo(here, target, pose.heading, c.speed))
-        self._wait(lambda: float(np.linalg.norm(positions[-1][1] - target)) < c.arrive_tolerance,
-                   c.link_timeout + float(np.linalg.norm(target - here)) / c.speed * 3,
-                   f"{self.spec} did not reach the start pose")
-        self._t_mission = self._vehicle_now()
-        # Watched from here to the landing, once a heartbeat has reported it (the last one
-        # may predate the switch: PX4's heartbeat comes at 1 Hz).
-        self._mission_mode = (px4_custom_mode("OFFBOARD") if self.px4
-                              else arducopter_custom_mode("GUIDED"))
-        self._mode_seen = False
-        self._wait_vehicle_time(self._t_mission + c.hold_time)
-        self._mark_span()
-        self._say("mapping")
+
+    def _take_back(self) -> None:
+        """Take a flying vehicle back where it is: a hold of its position streams, then
+        OFFBOARD (GUIDED), as PX4 asks of a switch in flight (setpoints first); then climb
+        or descend to the mapping altitude there. Nothing is sent to a vehicle outside the
+        geofence (LinkError: the pilot brings it back first). `airborne` records it."""
+        c = self.config
+        positions = self.telemetry.positions
+        here = self.position()[1].copy()
+        yaw = self.telemetry.yaw()
+        was = self._mode_name(self.telemetry.custom_mode)
+        if not bool(self.fence.contains(here)):
+            raise LinkError(f"{self.spec} is in the air at {np.round(here, 2).tolist()} m, "
+                            f"outside the geofence: bring it back inside, then resume")
+        self.send_stream(Hold(here, yaw))
+        time.sleep(OFFBOARD_PRIMING_S)
+        flown = self._flown_mode()
+        custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.px4:
+            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, *px4_mode_params("OFFBOARD"))
+        else:
+            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, flown)
+        # A pilot's switch away from here on stops the mission, as in flight.
+        self._mission_mode, self._mode_seen = flown, False
+        self.airborne = {"mode": was, "position": [float(v) for v in here]}
+        self._say(f"{'PX4' if self.px4 else 'ArduPilot'} vehicle in the air in {was} at "
+                  f"{here[2]:.2f} m: taken back in {self._mode_name(flown)}, no arming, no "
+                  f"take-off")
+        self._say(f"{'climbing' if self.altitude >= here[2] else 'descending'} to "
+                  f"{self.altitude:.2f} m")
+        top = np.array([here[0], here[1], self.altitude])
+        self.send_stream(GoTo(here, top, yaw, c.speed))
+        self._wait(lambda: abs(positions[-1][1][2] - self.altitude) < 0.2,
+                   c.link_timeout + abs(self.altitude - here[2]) / c.speed * 3,
+                   f"{self.spec} did not reach {self.altitude} m")
 
     def pose(self) -> Pose:
         """The vehicle's estimate: LOCAL_POSITION_NED and ATTITUDE's yaw, in ENU."""
@@ -427,13 +516,24 @@ class MavlinkLink:
             self.send_stream(HoldHere(self.position()[1]))
             raise GeofenceBreach(f"action {action.name!r} leaves the geofence; refused")
         speed = cornering_speed(action, c.speed, c.max_lateral_accel)
-        # Straight on from the previous action: its stream still moves (coasting, braking)
-        # when the mission read the pose this action starts from; start there, at that speed.
-        v0, start_at = 0.0, None
+        # Straight on from the previous action: its stream still moves (coasting) when the
+        # mission read the pose this action starts from; start there, at that speed, as if
+        # it had started then (the coast and the spline's first metres nearly coincide).
+        v0, start_at, previous = 0.0, None, None
         if self._spline is not None and self._pose_time is not None:
             previous, t_prev = self._spline
-            v0, start_at = previous.speed_at(self._pose_time - t_prev), self._pose_time
+            v0 = previous.speed_at(self._pose_time - t_prev)
+            start_at = self._pose_time if v0 > 0 else None  # at rest: from where it holds
         stream = Spline(action, self.altitude, speed, v0, c.ramp_accel)
+        if start_at is not None:
+            # What the vehicle follows now against where this stream would have it: apart
+            # once the plan came late (the previous stream brakes, the coast runs straight
+            # past the spline's bend): plan again from where it stops.
+            now = self._vehicle_now()
+            jump = np.linalg.norm(setpoint_at(stream, now - start_at)[0].position
+                                  - setpoint_at(previous, now - t_prev)[0].position)
+            if jump > STALE_JUMP_M:
+                self._stale(previous, t_prev)
         t0 = self.send_stream(stream, start_at)
         self._spline = (stream, t0)
         t_end = t0 + stream.duration
@@ -444,6 +544,17 @@ class MavlinkLink:
             raise
         self._mark_span()
         return self._samples(t0, t_end, speed)
+
+    def _stale(self, previous: Spline, t_prev: float) -> None:
+        """The plan came too late: the vehicle, following the previous stream on (its coast
+        straight past the new spline's bend, then its braking), is no longer where the new
+        stream would have it. Wait until it stands, then StalePlan (the mission plans again
+        from there; the stream holds its stop point meanwhile)."""
+        self._wait_vehicle_time(t_prev + previous.stop_time)
+        self._pose_time = None
+        self.late_plans += 1
+        raise StalePlan("the plan came after the vehicle had flown on from where it was "
+                        "made; it stopped, to be planned again")
 
     def _samples(self, t0: float, t_end: float, speed: float) -> RangeSamples:
         """A row for each reading stamped in [t0, t_end] (vehicle s)."""
