@@ -8,9 +8,12 @@ shared by every process of the machine, so they compare with this process's cloc
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -25,7 +28,7 @@ from flight.links.mavlink.link import MavlinkConfig, MavlinkLink  # noqa: E402
 from flight.links.mavlink.setpoints import GoTo  # noqa: E402
 from flight.links.protocol import LinkError  # noqa: E402
 from planner.actions import ActionSet, Pose  # noqa: E402
-from tests.support import sitl_with_stats  # noqa: E402
+from tests.support import free_udp_port, sitl_with_stats  # noqa: E402
 from twin.sitl.link_faults import LOW_RANGE_M, LinkFaults  # noqa: E402
 
 FS = FailsafeConfig()  # the limits the CLI's link flies with
@@ -287,3 +290,140 @@ def test_low_range_holds_at_once_then_lands_and_exits_failsafe(tmp_path, capsys)
     assert abs(hold_p[2] - before[-1, 3]) <= HOLD_TOL_M  # no climb, no descent: same height
     # Then no setpoint at all (a landing vehicle gets none); 50 ms for frames in flight.
     assert not np.any(sp[:, 0] > t_land + 0.05)
+
+
+@contextlib.contextmanager
+def _router_with_strangers(vehicle_link: str):
+    """A MAVLink router (as mavlink-router on a real drone) between the client and the
+    vehicle, over real UDP, that also forwards the link's other talkers to the client: the
+    vehicle's own camera (system 1, component 100, MAV_AUTOPILOT_INVALID) and another
+    vehicle (system 2: an autopilot, disarmed, custom mode 0), each heartbeating at 5 Hz,
+    the camera from the start, the other vehicle once the client has heard the vehicle's
+    own heartbeat (which of two vehicles heard first to fly is not the client's to guess).
+    Yields (the client's link spec, a list that counts the strangers' heartbeats sent)."""
+    import select
+    import socket
+    import threading
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    vehicle = ("127.0.0.1", int(vehicle_link.rsplit(":", 1)[1]))
+    port = free_udp_port()
+    front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    front.bind(("127.0.0.1", port))
+    back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    back.bind(("127.0.0.1", 0))
+    client, sent, done = [], [], threading.Event()
+
+    class ToClient:
+        def write(self, data: bytes) -> None:
+            if client:
+                front.sendto(data, client[0])
+                sent.append(1)
+
+    camera = mavlink.MAVLink(ToClient(), srcSystem=1, srcComponent=100)
+    other = mavlink.MAVLink(ToClient(), srcSystem=2, srcComponent=1)
+    reader = mavlink.MAVLink(None)  # the vehicle's frames, as the client reads them
+    reader.robust_parsing = True
+    heard = []
+
+    def route() -> None:
+        next_beat = time.monotonic()
+        while not done.is_set():
+            for sock in select.select([front, back], [], [], 0.05)[0]:
+                data, addr = sock.recvfrom(65536)
+                if sock is front:
+                    client[:] = [addr]
+                    back.sendto(data, vehicle)
+                elif client:
+                    front.sendto(data, client[0])
+                    heard.extend(m for m in reader.parse_buffer(data) or []
+                                 if m.get_type() == "HEARTBEAT")
+            if time.monotonic() >= next_beat:
+                camera.heartbeat_send(mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID,
+                                      0, 0, mavlink.MAV_STATE_ACTIVE)
+                if heard:
+                    other.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR,
+                                         mavlink.MAV_AUTOPILOT_PX4, 0, 0,
+                                         mavlink.MAV_STATE_STANDBY)
+                next_beat += 0.2
+
+    thread = threading.Thread(target=route, daemon=True)
+    thread.start()
+    try:
+        yield f"mavlink://127.0.0.1:{port}", sent
+    finally:
+        done.set()
+        thread.join()
+        front.close()
+        back.close()
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_other_talkers_on_the_link_are_not_taken_for_the_vehicle(tmp_path, autopilot):
+    # The vehicle's camera's heartbeat (MAV_AUTOPILOT_INVALID, mode 0, disarmed) was taken
+    # for the vehicle's: "the vehicle left OFFBOARD for UNKNOWN", failsafe mode_changed, and
+    # the vehicle left in the air without setpoints; its commands went to the camera.
+    with sitl_with_stats(tmp_path, "--autopilot", autopilot) as (link, stats_path), \
+            _router_with_strangers(link) as (routed, strangers):
+        rc, summary = _fly(tmp_path, routed, 3)
+    assert rc == 0, summary.get("stop_reason")
+    assert len(strangers) > 10  # heard all along the mission (5 Hz each, several seconds)
+    assert summary["status"] == "completed" and summary["steps_flown"] == 3
+    s = json.loads(stats_path.read_text())
+    assert s["setpoints"] > 0 and s["commands"] > 0  # the vehicle itself was flown
+
+
+REFUSING_VEHICLE = """
+import sys, time
+from pymavlink import mavutil
+port, refused, result = (int(v) for v in sys.argv[1:4])
+m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
+print("listening", flush=True)
+t0 = next_beat = time.monotonic()
+while True:
+    now = time.monotonic()
+    msg = m.recv_match(blocking=True, timeout=0.02)
+    if msg is not None and msg.get_type() == "COMMAND_LONG":
+        if msg.command == refused:  # PX4 says why first
+            m.mav.statustext_send(mavutil.mavlink.MAV_SEVERITY_CRITICAL,
+                                  b"Arming denied: Resolve system health failures")
+        m.mav.command_ack_send(msg.command, result if msg.command == refused else 0)
+    if now >= next_beat:
+        t = int((now - t0) * 1000)
+        try:  # a PX4 quadrotor, disarmed, on the ground
+            m.mav.heartbeat_send(2, 12, 1, 0, 3)
+            m.mav.local_position_ned_send(t, 0, 0, 0, 0, 0, 0)
+            m.mav.attitude_send(t, 0, 0, 0, 0, 0, 0)
+            m.mav.distance_sensor_send(t, 5, 4000, 3, 0, 0, 25, 255)
+        except OSError:  # no client yet
+            pass
+        next_beat = now + 0.05
+"""
+
+
+@pytest.mark.parametrize(("command", "result", "names"), [
+    (400, 1, "command 400 MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_TEMPORARILY_REJECTED"),
+    (176, 2, "command 176 MAV_CMD_DO_SET_MODE: MAV_RESULT_DENIED"),
+])
+def test_a_vehicle_that_refuses_to_arm_is_named_with_its_reason(tmp_path, capsys, command,
+                                                               result, names):
+    # It said "vehicle refused command 400 (MAV_RESULT 1)": numbers a user must look up,
+    # and not the vehicle's own reason. A stand-in for a real drone whose pre-arm checks
+    # fail (the sitl's never do on the ground), over real UDP.
+    port = free_udp_port()
+    vehicle = subprocess.Popen([sys.executable, "-c", REFUSING_VEHICLE, str(port),
+                                str(command), str(result)], stdout=subprocess.PIPE,
+                               text=True, env={**os.environ, "MAVLINK20": "1"})
+    try:
+        assert vehicle.stdout.readline() == "listening\n"
+        rc, _ = _fly(tmp_path, f"udpout:127.0.0.1:{port}", 2)
+    finally:
+        vehicle.kill()
+        vehicle.wait()
+        vehicle.stdout.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert err[0] == (f"bopomdp: error: the vehicle refused {names}; it says 'Arming denied: "
+                      f"Resolve system health failures'")
+    assert not (tmp_path / "run").exists()  # nothing flown, nothing kept

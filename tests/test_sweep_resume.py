@@ -262,6 +262,11 @@ def test_sweep_writes_a_folder_per_cell_and_the_combined_table(tmp_path, capsys)
     (SWEEP + "kappa = 2\n", [], "[mission] may not set 'kappa'"),
     (SWEEP.replace("trials = 2", "trials = 0"), [], "trials must be a positive integer"),
     (SWEEP, ["--kappa", "3"], "--kappa conflicts with a sweep"),
+    # (these two said "[mission] may not set 'hyper'", a table the user never wrote)
+    (SWEEP.replace("[mission]", 'hypers = ["fixed"]\n[mission]'), ["--hyper", "learned"],
+     "--hyper conflicts with a sweep (the sweep's 'hypers' sets it)"),
+    (SWEEP.replace("[mission]", "amplitudes = [1.0]\n[mission]"), ["--terrain-scale", "2"],
+     "--terrain-scale conflicts with a sweep (the sweep's 'amplitudes' sets it)"),
     ("terrains = [", [], "malformed TOML"),
 ])
 def test_bad_sweep_file_is_one_line_and_status_2(tmp_path, capsys, text, flags, message):
@@ -317,3 +322,36 @@ def test_a_resume_over_a_changed_height_map_is_refused(tmp_path, capsys):
     (out / "config.json").write_text(json.dumps(doc))
     assert main(["experiment", "--resume", str(out), "--quiet"]) == 0
     assert len(log.read_text().splitlines()) == 2
+
+
+def test_a_sweep_given_an_axis_key_by_flag_resumes(tmp_path, capsys):
+    # config.json records the optional axes it did not sweep as null and the flags' keys
+    # in its mission: reading it back took the null axes for axes, refused the mission's
+    # hyper ("[mission] may not set 'hyper'") and the sweep could never be resumed.
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SWEEP.replace('"two_pits", "hills"', '"hills"').replace(
+        "kappas = [1.0, 5.0]", "kappas = [1.0]"))
+    flags = ["--hyper", "learned", "--terrain-scale", "0.5", "--terrain-size", "8x8",
+             "--quiet"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    for out in (whole, cut):
+        assert main(["experiment", "--sweep", str(sweep), *flags, "--out", str(out)]) == 0
+    log = cut / RESULTS_FILE
+    log.write_text(log.read_text().splitlines(keepends=True)[0])  # as a kill leaves it
+    assert main(["experiment", "--resume", str(cut), "--quiet"]) == 0, capsys.readouterr().err
+    assert len(_records(cut)) == 4  # two planners x two trials
+    for name in ("sweep.csv", "sweep.md"):
+        assert (cut / name).read_bytes() == (whole / name).read_bytes(), name
+    cell = "hills_kappa1_depth2_std"
+    _same_files(cut / cell, whole / cell)
+
+
+def test_a_config_key_the_sweep_sets_is_named_as_given(tmp_path, capsys):
+    sweep, config = tmp_path / "sweep.toml", tmp_path / "mission.toml"
+    sweep.write_text(SWEEP)
+    config.write_text("kappa = 2.0\n")
+    assert main(["experiment", "--sweep", str(sweep), "--config", str(config), "--out",
+                 str(tmp_path / "o")]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == [f"bopomdp: error: {config}: 'kappa' conflicts with a sweep (the sweep "
+                     f"sets it; give it in the sweep file)"]
