@@ -20,6 +20,12 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+# numpy.random now, not on its first use (numpy imports it lazily, at the first np.random):
+# a Ctrl-C landing in its Cython initialisation is swallowed there, and the command went on
+# as if none had come (test_interrupt's Ctrl-C at a flight's recorder start: lost in 5 of
+# 15 runs once the command's other imports had become lazy; none in 30 with this). 11 ms.
+import numpy.random  # noqa: E402,F401
+
 
 def _quiet_matplotlib_cache_dir() -> None:
     """Drop matplotlib's two stderr lines when HOME is read-only or unset (it then uses a
