@@ -94,6 +94,40 @@ def _whole_rows(path) -> list[dict]:
     return rows
 
 
+# A Ctrl-C at the moment a module is imported: the command's own process signals itself
+# from an import hook (sitecustomize on PYTHONPATH), the event being the import.
+SIGINT_AT_IMPORT = """
+import os, signal, sys
+class _AtImport:
+    fired = False
+    def find_spec(self, name, path=None, target=None):
+        if name == os.environ.get("SIGINT_AT_IMPORT") and not _AtImport.fired:
+            _AtImport.fired = True
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+sys.meta_path.insert(0, _AtImport())
+"""
+
+
+def test_ctrl_c_while_the_planners_scipy_loads(tmp_path):
+    """scipy's imports (the planner's, loaded when it is made) run numpy.f2py's import
+    through code from a string; a KeyboardInterrupt raised in there left CPython marked as
+    stopped by an unhandled one, and the command, having said `bopomdp: interrupted`,
+    killed itself with SIGINT at exit (status -2, not 130). They load with the signals
+    held now (flight.mission.build.load_numerics)."""
+    (tmp_path / "hook").mkdir()
+    (tmp_path / "hook" / "sitecustomize.py").write_text(SIGINT_AT_IMPORT)
+    env = dict(os.environ, SIGINT_AT_IMPORT="numpy.f2py",
+               PYTHONPATH=os.pathsep.join([str(tmp_path / "hook"),
+                                           *filter(None, [os.environ.get("PYTHONPATH")])]))
+    done = subprocess.run([sys.executable, "-m", "flight.cli", "fly", "--link", "kinematic",
+                           "--steps", "3", "--rerun", "off", "--quiet", "--out", "run"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=GUARD_S, preexec_fn=_as_under_a_terminal)
+    assert done.returncode == EXIT_INTERRUPTED, (done.returncode, done.stderr)
+    assert done.stderr.strip().splitlines() == [INTERRUPTED], done.stderr
+
+
 def test_ctrl_c_mid_flight_keeps_the_steps_flown(tmp_path):
     proc = _start(["fly", "--link", "kinematic", "--steps", "200", "--config",
                    small_mission(tmp_path), "--out", "run"], tmp_path)

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
+from flight.interrupt import deferred
 from flight.mission.config import MissionConfig
 from flight.mission.streams import terrain_stream
+from planner import numerics
 from planner.actions import TURN_BACK_SWING, ActionSet, turns_up_to
 from planner.gp import GaussianProcess
 from planner.hyper import HyperLearner, HyperPriors, LearningConfig, LogNormalPrior
@@ -113,8 +115,19 @@ def planner_config(config: MissionConfig) -> PlannerConfig:
                          local_tol=LOCAL_TOL if config.belief == "local" else None)
 
 
+def load_numerics() -> None:
+    """planner.numerics.load() (the planner's and learner's scipy) with Ctrl-C, SIGTERM and
+    SIGHUP held until it is done (flight.interrupt.deferred). A KeyboardInterrupt raised
+    inside scipy's imports, which run code from strings, left CPython marked as stopped by
+    an unhandled one: the command said `bopomdp: interrupted` and then killed itself with
+    SIGINT at exit, status -2 instead of 130 (in 8 of 20 Ctrl-Cs 0.1-0.8 s into a flight)."""
+    with deferred():
+        numerics.load()
+
+
 def build_planner(config: MissionConfig, rng: np.random.Generator):
     """make_planner(config.planner, planner_config(config), rng)."""
+    load_numerics()
     return make_planner(config.planner, planner_config(config), rng)
 
 
