@@ -31,7 +31,7 @@ import numpy as np
 
 from flight.config import ConfigError
 from flight.experiments.config import ExperimentConfig
-from flight.experiments.plan import CONFIG_FILE, FORMAT, RunPlan
+from flight.experiments.plan import CONFIG_FILE, RunPlan
 from flight.experiments.results import RESULTS_FILE, from_record, read_results
 from flight.experiments.stats import paired_comparison
 from flight.experiments.trial import TrialResult
@@ -73,9 +73,7 @@ def _read_config(folder: Path) -> dict[str, Any]:
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{folder / CONFIG_FILE} is unreadable: "
                           f"{getattr(exc, 'strerror', None) or exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise ConfigError(f"{folder / CONFIG_FILE}: not a bopomdp run config")
-    return doc
+    return doc  # RunPlan.from_record checks that it is one
 
 
 def _experiment(folder: Path) -> tuple[Path, str, ExperimentConfig, dict[str, str]]:

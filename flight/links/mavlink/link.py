@@ -416,6 +416,14 @@ class MavlinkLink:
         """The custom_mode the mission flies the vehicle in: OFFBOARD or GUIDED."""
         return (px4_custom_mode("OFFBOARD") if self.px4 else arducopter_custom_mode("GUIDED"))
 
+    def _switch_to_flown_mode(self) -> None:
+        """DO_SET_MODE to the mission's mode: OFFBOARD (PX4's main and sub mode) or GUIDED."""
+        custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.px4:
+            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, *px4_mode_params("OFFBOARD"))
+        else:
+            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, arducopter_custom_mode("GUIDED"))
+
     def _mode_name(self, custom_mode: int) -> str:
         return (px4_mode_name if self.px4 else arducopter_mode_name)(custom_mode)
 
@@ -438,7 +446,6 @@ class MavlinkLink:
         """Arm and take off to the mapping altitude above where the vehicle stands."""
         c = self.config
         positions = self.telemetry.positions
-        custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         ground = self.position()[1]
         yaw = self.telemetry.yaw()
         top = np.array([ground[0], ground[1], self.altitude])
@@ -450,12 +457,12 @@ class MavlinkLink:
             # the ground into COM_DISARM_PRFLT.
             self.send_stream(Hold(top, yaw))
             time.sleep(OFFBOARD_PRIMING_S)
-            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, *px4_mode_params("OFFBOARD"))
+            self._switch_to_flown_mode()
             self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
             self._say(f"{name} vehicle armed in OFFBOARD")
             self._say(f"taking off to {self.altitude:.2f} m")
         else:
-            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, arducopter_custom_mode("GUIDED"))
+            self._switch_to_flown_mode()
             self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
             self._say(f"{name} vehicle armed in GUIDED")
             self._say(f"taking off to {self.altitude:.2f} m")
@@ -479,12 +486,8 @@ class MavlinkLink:
                             f"outside the geofence: bring it back inside, then resume")
         self.send_stream(Hold(here, yaw))
         time.sleep(OFFBOARD_PRIMING_S)
+        self._switch_to_flown_mode()
         flown = self._flown_mode()
-        custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.px4:
-            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, *px4_mode_params("OFFBOARD"))
-        else:
-            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, flown)
         # A pilot's switch away from here on stops the mission, as in flight.
         self._mission_mode, self._mode_seen = flown, False
         self.airborne = {"mode": was, "position": [float(v) for v in here]}
